@@ -1,0 +1,1 @@
+"""Dataset readers turning each dataset's own files into common `Video` records."""

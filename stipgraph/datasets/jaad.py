@@ -1,0 +1,308 @@
+"""JAAD 2.0 reader: the annotation XML folders of one JAAD root -> `Video` records."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from stipgraph.datasets.manifest import load_manifest
+from stipgraph.datasets.records import BEHAVIOUR_NAMES, Track, Video
+from stipgraph.errors import InputError
+
+NAME = "jaad"
+
+
+def _manifest() -> dict:
+    return load_manifest(NAME)
+
+
+def annotation_path(root: Path, kind: str, video_id: str) -> Path:
+    """Path of one annotation file; kind is annotations|attributes|traffic|vehicle."""
+    template = {
+        "annotations": "annotations/{video}.xml",
+        "attributes": "annotations_attributes/{video}_attributes.xml",
+        "traffic": "annotations_traffic/{video}_traffic.xml",
+        "vehicle": "annotations_vehicle/{video}_vehicle.xml",
+    }[kind]
+    return Path(root) / template.format(video=video_id)
+
+
+def check_root(root: Path) -> Path:
+    """Refuse a root that does not exist or has no `annotations/` folder."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError("dataset root does not exist", root)
+    if not (root / "annotations").is_dir():
+        raise InputError("not a JAAD root: no annotations/ folder", root)
+    return root
+
+
+def list_videos(root: Path) -> list[str]:
+    """All video ids with a main annotation file, sorted."""
+    root = check_root(root)
+    return sorted(p.stem for p in (root / "annotations").glob("video_*.xml"))
+
+
+def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
+    """Map video id -> split name from `split_ids/<split_type>/{train,val,test}.txt`.
+
+    Videos of the root that no split file names are left out of the map; a split file
+    naming a video that has no annotation file is an error.
+    """
+    root = check_root(root)
+    manifest = _manifest()
+    if split_type not in manifest["split_types"]:
+        raise InputError(f"unknown split type {split_type!r}; expected one of {manifest['split_types']}")
+    folder = root / "split_ids" / split_type
+    if not folder.is_dir():
+        raise InputError("split folder is missing", folder)
+    available = set(list_videos(root))
+    splits: dict[str, str] = {}
+    for split in manifest["splits"]:
+        path = folder / f"{split}.txt"
+        if not path.exists():
+            continue
+        for line_number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            video_id = line.strip()
+            if not video_id:
+                continue
+            if video_id not in available:
+                raise InputError(
+                    f"names video {video_id!r} but {annotation_path(root, 'annotations', video_id)} is missing",
+                    path,
+                    f"line {line_number}",
+                )
+            splits[video_id] = split
+    return splits
+
+
+def _parse(path: Path, root_tag: str) -> ET.Element:
+    if not path.exists():
+        raise InputError("annotation file is missing", path)
+    try:
+        element = ET.parse(path).getroot()
+    except ET.ParseError as error:
+        raise InputError(f"malformed XML ({error})", path) from None
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise InputError(f"unreadable ({error})", path) from None
+    if element.tag != root_tag:
+        raise InputError(f"root element is <{element.tag}>, expected <{root_tag}>", path)
+    return element
+
+
+def _encode(vocabulary: str, value: str | None, path: Path, record: str) -> int:
+    manifest = _manifest()
+    value = (value or "").strip()
+    value = manifest["vocabulary_aliases"].get(vocabulary, {}).get(value, value)
+    ignored = manifest["ignored_values"].get(vocabulary, {})
+    if value in ignored:
+        return int(ignored[value])
+    words = manifest["vocabularies"][vocabulary]
+    if value not in words:
+        raise InputError(f"{vocabulary} value {value!r} is not one of {words}", path, record)
+    return words.index(value)
+
+
+def _int(value: str | None, path: Path, record: str, name: str) -> int:
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(f"{name} is {value!r}, not a number", path, record) from None
+    if not math.isfinite(number) or number != int(number) or abs(number) > 2**31:
+        raise InputError(f"{name} is {value!r}, not an integer", path, record)
+    return int(number)
+
+
+def _float(value: str | None, path: Path, record: str, name: str) -> float:
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(f"{name} is {value!r}, not a number", path, record) from None
+    if not math.isfinite(number) or abs(number) > 1e7:
+        raise InputError(f"{name} is {value!r}, not a finite coordinate", path, record)
+    return number
+
+
+def _task(annotations: ET.Element, path: Path) -> tuple[int, int, int, dict[str, int]]:
+    task = annotations.find("meta/task")
+    if task is None:
+        raise InputError("no meta/task element", path)
+    n_frames = _int(task.findtext("size"), path, "meta/task/size", "frame count")
+    width = _int(task.findtext("original_size/width"), path, "meta/task/original_size", "width")
+    height = _int(task.findtext("original_size/height"), path, "meta/task/original_size", "height")
+    if n_frames <= 0 or width <= 0 or height <= 0:
+        raise InputError(f"size {n_frames} frames {width}x{height} is not positive", path, "meta/task")
+    scene = {}
+    for name in ("time_of_day", "weather", "location"):
+        text = task.findtext(f"video_attributes/{name}")
+        scene[name] = _encode(name, text, path, f"video_attributes/{name}") if text is not None else -1
+    return n_frames, width, height, scene
+
+
+def _read_track(
+    element: ET.Element, index: int, n_frames: int, width: int, height: int, path: Path
+) -> tuple[Track, int] | None:
+    label = element.get("label")
+    kinds = _manifest()["track_labels"]
+    if label not in kinds:
+        raise InputError(f"track label {label!r} is not one of {sorted(kinds)}", path, f"track {index}")
+    kind = kinds[label]
+    frames, boxes, occlusion = [], [], []
+    behaviour: dict[str, list[int]] = {name: [] for name in BEHAVIOUR_NAMES} if kind == "beh" else {}
+    track_id = old_id = None
+    clipped = 0
+    for box_index, box in enumerate(element.iter("box")):
+        record = f"track {index} box {box_index}"
+        if box.get("outside", "0") == "1":
+            continue
+        frame = _int(box.get("frame"), path, record, "frame")
+        record = f"track {track_id or index} frame {frame}"
+        if not 0 <= frame < n_frames:
+            raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
+        x1, y1, x2, y2 = (_float(box.get(k), path, record, k) for k in ("xtl", "ytl", "xbr", "ybr"))
+        attributes = {a.get("name"): (a.text or "") for a in box.findall("attribute")}
+        box_id = attributes.get("id", "").strip()
+        if not box_id:
+            raise InputError("box has no id attribute", path, record)
+        if track_id is None:
+            track_id, old_id = box_id, attributes.get("old_id", "").strip()
+        elif box_id != track_id:
+            raise InputError(f"id changes from {track_id!r} to {box_id!r} inside one track", path, record)
+        if x2 < x1 or y2 < y1:
+            raise InputError(f"box ({x1}, {y1}, {x2}, {y2}) has negative size", path, record)
+        cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
+        cx2, cy2 = min(max(x2, 0.0), width), min(max(y2, 0.0), height)
+        if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
+            clipped += 1
+            if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
+                continue  # entirely outside the image: nothing left to describe
+        if "occlusion" in attributes:
+            occ = _encode("occlusion", attributes["occlusion"], path, record)
+        else:
+            occ = 1 if box.get("occluded", "0") == "1" else 0
+        frames.append(frame)
+        boxes.append((cx1, cy1, cx2, cy2))
+        occlusion.append(occ)
+        for name in behaviour:
+            behaviour[name].append(_encode(name, attributes.get(name), path, record))
+    if track_id is None:
+        return None
+    order = np.argsort(np.asarray(frames, dtype=np.int64), kind="stable")
+    frames_array = np.asarray(frames, dtype=np.int32)[order]
+    if len(frames_array) > 1 and np.any(np.diff(frames_array) == 0):
+        duplicate = int(frames_array[1:][np.diff(frames_array) == 0][0])
+        raise InputError(f"two boxes for frame {duplicate}", path, f"track {track_id}")
+    track = Track(
+        track_id=track_id,
+        kind=kind,
+        frames=frames_array,
+        boxes=np.asarray(boxes, dtype=np.float32).reshape(-1, 4)[order],
+        occlusion=np.asarray(occlusion, dtype=np.int8)[order],
+        old_id=old_id or "",
+        behaviour={name: np.asarray(values, dtype=np.int8)[order] for name, values in behaviour.items()},
+    )
+    return track, clipped
+
+
+def _read_attributes(root: Path, video_id: str) -> dict[str, dict[str, int]]:
+    path = annotation_path(root, "attributes", video_id)
+    element = _parse(path, "ped_attributes")
+    manifest = _manifest()
+    integers = set(manifest["integer_attributes"])
+    vocabularies = manifest["vocabularies"]
+    result: dict[str, dict[str, int]] = {}
+    for index, pedestrian in enumerate(element.findall("pedestrian")):
+        track_id = pedestrian.get("id")
+        record = f"pedestrian {track_id or index}"
+        if not track_id:
+            raise InputError("pedestrian has no id", path, record)
+        values: dict[str, int] = {}
+        for name, text in pedestrian.attrib.items():
+            if name in ("id", "old_id"):
+                continue
+            if name in integers:
+                values[name] = _int(text, path, record, name)
+            elif name in vocabularies:
+                values[name] = _encode(name, text, path, record)
+        result[track_id] = values
+    return result
+
+
+def _read_context(root: Path, video_id: str, n_frames: int) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    manifest = _manifest()
+    context = {name: np.zeros(n_frames, dtype=np.int8) for name in manifest["binary_traffic_flags"]}
+    context["traffic_light"] = np.zeros(n_frames, dtype=np.int8)
+    context["vehicle_action"] = np.zeros(n_frames, dtype=np.int8)
+    seen_traffic = np.zeros(n_frames, dtype=bool)
+    seen_vehicle = np.zeros(n_frames, dtype=bool)
+
+    path = annotation_path(root, "traffic", video_id)
+    traffic = _parse(path, "traffic_scene")
+    road = traffic.findtext("road_type")
+    scene = {"road_type": _encode("road_type", road, path, "road_type") if road is not None else -1}
+    for element in traffic.findall("frame"):
+        frame = _int(element.get("id"), path, "frame", "frame id")
+        record = f"frame {frame}"
+        if not 0 <= frame < n_frames:
+            raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
+        for name in manifest["binary_traffic_flags"]:
+            value = _int(element.get(name, "0"), path, record, name)
+            if value not in (0, 1):
+                raise InputError(f"{name} is {value}, expected 0 or 1", path, record)
+            context[name][frame] = value
+        context["traffic_light"][frame] = _encode("traffic_light", element.get("traffic_light", "n/a"), path, record)
+        seen_traffic[frame] = True
+
+    path = annotation_path(root, "vehicle", video_id)
+    vehicle = _parse(path, "vehicle_info")
+    for element in vehicle.findall("frame"):
+        frame = _int(element.get("id"), path, "frame", "frame id")
+        record = f"frame {frame}"
+        if not 0 <= frame < n_frames:
+            raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
+        context["vehicle_action"][frame] = _encode("vehicle_action", element.get("action"), path, record)
+        seen_vehicle[frame] = True
+    context["traffic_known"] = seen_traffic.astype(np.int8)
+    context["vehicle_known"] = seen_vehicle.astype(np.int8)
+    return context, scene
+
+
+def read_video(root: Path, video_id: str) -> Video:
+    """Read every annotation file of one video into a `Video` record."""
+    root = Path(root)
+    path = annotation_path(root, "annotations", video_id)
+    annotations = _parse(path, "annotations")
+    n_frames, width, height, scene = _task(annotations, path)
+    tracks: list[Track] = []
+    clipped = 0
+    seen: set[str] = set()
+    for index, element in enumerate(annotations.findall("track")):
+        result = _read_track(element, index, n_frames, width, height, path)
+        if result is None:
+            continue
+        track, track_clipped = result
+        if track.track_id in seen:
+            raise InputError(f"track id {track.track_id!r} occurs twice", path, f"track {index}")
+        seen.add(track.track_id)
+        clipped += track_clipped
+        tracks.append(track)
+    attributes = _read_attributes(root, video_id)
+    for track in tracks:
+        if track.kind == "beh":
+            track.attributes = dict(attributes.get(track.track_id, {}))
+    context, traffic_scene = _read_context(root, video_id, n_frames)
+    scene.update(traffic_scene)
+    return Video(
+        video_id=video_id,
+        n_frames=n_frames,
+        width=width,
+        height=height,
+        fps=float(_manifest()["fps"]),
+        tracks=tracks,
+        context=context,
+        scene=scene,
+        clipped_boxes=clipped,
+    )
