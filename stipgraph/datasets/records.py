@@ -7,7 +7,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 TRACK_KINDS = ("beh", "ped", "people")
-"""beh: behaviour-annotated pedestrian; ped: bystander; people: a group box."""
+"""Person tracks. beh: behaviour-annotated pedestrian; ped: bystander; people: a group box."""
+
+OBJECT_KINDS = ("vehicle", "traffic_light", "sign", "crosswalk", "transit_station")
+"""Annotated non-person objects (PIE, synthetic scenes); their kind is their class."""
 
 BEHAVIOUR_NAMES = ("cross", "action", "look", "nod", "hand_gesture", "reaction")
 """Per-frame behaviour labels of behaviour tracks (targets only, never model inputs)."""
@@ -40,7 +43,8 @@ class Video:
     width: int
     height: int
     fps: float
-    tracks: list[Track]
-    context: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (n_frames,) int8
+    tracks: list[Track]  # person tracks, kind in TRACK_KINDS
+    context: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (n_frames,) numbers
+    objects: list[Track] = field(default_factory=list)  # non-person objects, kind in OBJECT_KINDS
     scene: dict[str, int] = field(default_factory=dict)  # video-level context, encoded
     clipped_boxes: int = 0  # boxes that extended past the image and were clipped
