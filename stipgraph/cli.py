@@ -1,0 +1,191 @@
+"""Command line: parses options, calls the run functions of each stage, prints results."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from stipgraph import __version__
+from stipgraph.errors import InputError
+
+METRIC_ORDER = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
+
+
+def _fail(message: str, debug: bool) -> None:
+    if debug:
+        traceback.print_exc()
+    click.echo(f"error: {message}", err=True)
+    sys.exit(2)
+
+
+def guarded(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn bad input into one line on stderr and exit code 2 (a traceback only with --debug)."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        debug = bool(click.get_current_context().find_root().params.get("debug"))
+        try:
+            return command(*args, **kwargs)
+        except InputError as error:
+            _fail(str(error), debug)
+        except OSError as error:
+            where = f"{error.filename}: " if getattr(error, "filename", None) else ""
+            _fail(f"{where}{error.strerror or error}", debug)
+        except KeyboardInterrupt:
+            _fail("interrupted; rerun the same command to resume", debug)
+
+    return wrapper
+
+
+def format_metrics(result: dict[str, Any]) -> str:
+    """Human-readable lines for an eval result (the JSON file keeps every key)."""
+
+    def line(values: dict[str, Any]) -> str:
+        parts = []
+        for key in METRIC_ORDER:
+            value = values.get(key)
+            parts.append(f"{key} {value:.4f}" if isinstance(value, (int, float)) else f"{key} n/a")
+        return "  ".join(parts)
+
+    head = (
+        f"split {result.get('split')}  protocol {result.get('protocol')}"
+        f"  horizon {result.get('horizon')}  samples {result.get('samples')}"
+    )
+    lines = [head, line(result)]
+    onset = result.get("onset")
+    if isinstance(onset, dict) and onset.get("samples"):
+        lines.append(f"onset ({onset['samples']} windows not crossing at the last observed frame)")
+        lines.append(line(onset))
+    return "\n".join(lines)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="stipgraph")
+@click.option("--debug", is_flag=True, help="Show full tracebacks instead of one-line errors.")
+def main(debug: bool) -> None:
+    """Predict whether pedestrians are about to cross, with spatiotemporal graphs.
+
+    Stage one (`features`) reads a dataset once and writes a feature cache; stage two
+    (`train`, `eval`) works on that cache alone. `demo` runs both on a bundled subset of
+    the real JAAD annotations.
+    """
+
+
+@main.command()
+@click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), required=True, help="Dataset format of ROOT.")
+@click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root folder.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Cache to write (X.h5, plus X.parquet).")
+@click.option(
+    "--mode",
+    type=click.Choice(["geometry", "visual"]),
+    default="geometry",
+    show_default=True,
+    help="geometry: from annotations alone; visual: from video frames.",
+)
+@click.option("--split-type", default="default", show_default=True, help="Which split_ids folder assigns splits.")
+@click.option("--max-objects", type=click.IntRange(1, 64), default=10, show_default=True, help="Object nodes per frame.")
+@click.option("--no-progress", is_flag=True, help="Hide the per-video progress bar.")
+@guarded
+def features(
+    dataset: str, root: Path, out: Path, mode: str, split_type: str, max_objects: int, no_progress: bool
+) -> None:
+    """Stage one: read a dataset and write the per-frame feature cache.
+
+    Interrupted runs resume: rerun the same command and finished videos are kept.
+    """
+    from stipgraph.extract.run import FeaturesConfig, run_features
+
+    if mode != "geometry":
+        raise InputError(f"--mode {mode} is not available yet; use --mode geometry")
+    config = FeaturesConfig(
+        dataset=dataset,
+        root=root,
+        out=out,
+        mode=mode,
+        split_type=split_type,
+        max_objects=max_objects,
+        progress=not no_progress,
+    )
+    path = run_features(config)
+    click.echo(f"wrote {path} and {path.with_suffix('.parquet')}")
+
+
+def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    options = [
+        click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
+        click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
+        click.option("--model", default="graph", show_default=True, help="Model to train."),
+        click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default="paper", show_default=True),
+        click.option("--subset", type=click.Choice(["beh", "all"]), default="beh", show_default=True,
+                     help="Benchmark sample set: behaviour tracks, or with bystanders."),
+        click.option("--obs", "obs_frames", type=click.IntRange(1), default=None,
+                     help="Observed frames T [default: 30 paper, 16 benchmark]."),
+        click.option("--horizon", "horizon_frames", type=click.IntRange(1), default=30, show_default=True,
+                     help="Future frames K to predict (paper protocol)."),
+        click.option("--stride", "stride_frames", type=click.IntRange(1), default=10, show_default=True,
+                     help="Window stride in frames (paper protocol)."),
+        click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs."),
+        click.option("--seed", type=int, default=0, show_default=True),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+@main.command()
+@_train_options
+@guarded
+def train(**options: Any) -> None:
+    """Stage two: train on the train split of a cache, select the epoch on val."""
+    from stipgraph.graphmodel import train as training
+    from stipgraph.graphmodel.config import TrainConfig
+
+    options = {key: value for key, value in options.items() if value is not None}
+    result = training.run(TrainConfig(**options))
+    click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
+
+
+@main.command("eval")
+@click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5).")
+@click.option("--checkpoint", type=click.Path(path_type=Path), required=True, help="Run folder written by train.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="val", show_default=True)
+@click.option("--horizon", "horizon_frames", type=click.IntRange(1), default=None,
+              help="Future frames to score [default: the model's].")
+@click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default=None, help="[default: the run's]")
+@click.option("--subset", type=click.Choice(["beh", "all"]), default=None, help="[default: the run's]")
+@click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the metrics here.")
+@guarded
+def evaluate(**options: Any) -> None:
+    """Score a trained run on one split and print the metrics."""
+    from stipgraph.graphmodel import evaluate as evaluation
+    from stipgraph.graphmodel.config import EvalConfig
+
+    options = {key: value for key, value in options.items() if value is not None}
+    result = evaluation.run(EvalConfig(**options))
+    click.echo(format_metrics(result))
+    if options.get("json_out"):
+        click.echo(f"metrics written to {options['json_out']}")
+
+
+@main.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("out/demo"), show_default=True,
+              help="Working folder for the demo's dataset, cache and run.")
+@click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs [default: the trainer's].")
+@guarded
+def demo(out: Path, epochs: int | None) -> None:
+    """Run the whole pipeline on the bundled subset of the real JAAD annotations."""
+    from stipgraph.demo import run_demo
+
+    for title, result in run_demo(out, epochs=epochs):
+        click.echo(title)
+        click.echo(format_metrics(result))
+
+
+if __name__ == "__main__":
+    main()

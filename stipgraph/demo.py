@@ -1,0 +1,44 @@
+"""The demo: bundled JAAD annotation subset -> geometry cache -> trained graph model -> val metrics."""
+
+from __future__ import annotations
+
+import tarfile
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+DEMO_ARCHIVE = "jaad_demo.tar.gz"
+
+
+def unpack_demo_dataset(out: Path) -> Path:
+    """Unpack the bundled JAAD subset (53 videos of the default train/val split) under `out`."""
+    root = Path(out) / "jaad_demo"
+    if (root / "split_ids" / "default" / "train.txt").exists():
+        return root
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with resources.as_file(resources.files("stipgraph.data") / DEMO_ARCHIVE) as archive:
+        with tarfile.open(archive, "r:gz") as bundle:
+            bundle.extractall(out, filter="data")
+    return root
+
+
+def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, Any]]]:
+    """Features, training and val evaluation on the bundled subset; returns titled results."""
+    from stipgraph.extract.run import FeaturesConfig, run_features
+    from stipgraph.graphmodel import evaluate, train
+    from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+
+    out = Path(out)
+    root = unpack_demo_dataset(out)
+    cache = out / "jaad_demo.h5"
+    if not cache.exists():
+        run_features(FeaturesConfig(dataset="jaad", root=root, out=cache))
+    results = []
+    run_dir = out / "run_paper_h30"
+    options: dict[str, Any] = {"cache": cache, "out": run_dir, "protocol": "paper", "horizon_frames": 30}
+    if epochs is not None:
+        options["epochs"] = epochs
+    train.run(TrainConfig(**options))
+    metrics = evaluate.run(EvalConfig(cache=cache, checkpoint=run_dir, split="val", json_out=out / "val_paper_h30.json"))
+    results.append(("paper protocol, observe 30 frames, predict 30 (val split of the bundled subset)", metrics))
+    return results
