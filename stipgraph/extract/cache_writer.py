@@ -1,0 +1,405 @@
+"""Per-video feature arrays -> crash-safe part files -> one complete `X.h5` + `X.parquet` cache."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import socket
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import h5py
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+import stipgraph
+from stipgraph.datasets.records import Track, Video
+from stipgraph.errors import InputError
+from stipgraph.extract.spatial import SPATIAL_FIELDS
+
+SCHEMA = "stipgraph-cache"
+SCHEMA_VERSION = 1
+
+TRACK_ARRAYS = {
+    "frames": np.int32,  # (L,)
+    "boxes": np.float32,  # (L, 4)
+    "pedestrian": np.float32,  # (L, Dp)
+    "object_offsets": np.int64,  # (L+1,)
+    "object_features": np.float32,  # (M, Do)
+    "object_spatial": np.float32,  # (M, 8)
+    "object_class": np.int16,  # (M,)
+}
+"""Datasets of `/videos/<video>/tracks/<track>/` and their dtypes (labels/ come on top)."""
+LABEL_DTYPE = np.int8
+
+INDEX_SCHEMA = pa.schema(
+    [
+        ("video", pa.string()),
+        ("track", pa.string()),
+        ("kind", pa.string()),
+        ("split", pa.string()),
+        ("first_frame", pa.int32()),
+        ("last_frame", pa.int32()),
+        ("n_frames", pa.int32()),
+        ("crosses", pa.bool_()),
+        ("crossing_onset", pa.int32()),
+        ("crossing", pa.int8()),
+        ("crossing_point", pa.int32()),
+        ("crossing_point_index", pa.int32()),
+        ("decision_point", pa.int32()),
+        ("old_id", pa.string()),
+    ]
+)
+"""Columns of `X.parquet`, one row per track; `crossing_onset` is the only nullable one."""
+
+COMPRESSION_MIN_ELEMENTS = 4096  # smaller datasets stay contiguous; larger ones are chunked and
+# deflated (level 1, byte shuffle): deterministic bytes, unlike lzf, whose output can vary run to run
+MANIFEST_NAME = "manifest.json"
+
+
+@dataclass(frozen=True)
+class FeatureMode:
+    """What one feature mode puts in a cache: its identity, its column names and its extractor.
+
+    `extract_video(video)` returns `{"context": (n_frames, Dc), "tracks": {track_id: arrays}}`
+    with the arrays of `TRACK_ARRAYS` plus `labels` (name -> (L,) int8) for every person track.
+    """
+
+    name: str
+    encoder: str
+    weights: str
+    preprocessing: dict
+    pedestrian_fields: tuple[str, ...]
+    object_fields: tuple[str, ...]
+    context_fields: tuple[str, ...]
+    object_classes: tuple[str, ...]
+    extract_video: Callable[[Video], dict[str, Any]] = field(compare=False)
+
+
+def canonical_json(value: Any) -> str:
+    """JSON with sorted keys and no spaces: the same value always gives the same string."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
+def config_hash(config_json: str) -> str:
+    """First 16 hex digits of the SHA-256 of the configuration JSON."""
+    return hashlib.sha256(config_json.encode("utf-8")).hexdigest()[:16]
+
+
+def index_path(out: Path) -> Path:
+    """`X.parquet` beside `X.h5`."""
+    return Path(out).with_suffix(".parquet")
+
+
+def parts_dir(out: Path) -> Path:
+    """`X.h5.parts/`: one finished part file per video while an extraction is unfinished."""
+    return Path(f"{out}.parts")
+
+
+def lock_path(out: Path) -> Path:
+    """`X.h5.lock`: held by the one process extracting into `X.h5`."""
+    return Path(f"{out}.lock")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _lock_holder(path: Path) -> dict | None:
+    """The lock's `{"pid", "host"}`, or None when the lock is gone or unreadable."""
+    try:
+        holder = json.loads(path.read_text(encoding="utf-8"))
+        return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
+    except (OSError, ValueError):
+        return None
+
+
+@contextmanager
+def extraction_lock(path: Path) -> Iterator[None]:
+    """Hold `path` (created with O_EXCL, holding our pid) for the duration of an extraction.
+
+    A lock of a live process, or of another host, is refused; a lock whose process is dead (or
+    that cannot be read) is stale and taken over.
+    """
+    path = Path(path)
+    payload = canonical_json({"host": socket.gethostname(), "pid": os.getpid()})
+    for _ in range(3):
+        try:
+            descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            holder = _lock_holder(path)
+            if holder is not None and (holder.get("host") != socket.gethostname() or _pid_alive(holder["pid"])):
+                raise InputError(
+                    f"another extraction (pid {holder['pid']} on {holder.get('host')}) is writing this cache; "
+                    "wait for it to finish, or remove the lock file if that process is gone",
+                    path,
+                ) from None
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
+            handle.write(payload)
+        break
+    else:
+        raise InputError("could not take the extraction lock", path)
+    try:
+        yield
+    finally:
+        try:
+            if path.read_text(encoding="utf-8") == payload:
+                path.unlink()
+        except OSError:
+            pass
+
+
+def open_parts(folder: Path, config_json: str) -> Path:
+    """Create the parts folder with its manifest, or check that an existing one matches.
+
+    A folder left by an interrupted run of the same configuration is resumed; one of another
+    configuration is refused, since mixing their parts would give a cache that lies.
+    """
+    folder = Path(folder)
+    digest = config_hash(config_json)
+    manifest_file = folder / MANIFEST_NAME
+    if folder.exists():
+        if not folder.is_dir():
+            raise InputError("is in the way of the extraction's parts folder; remove it", folder)
+        if manifest_file.exists():
+            try:
+                manifest = json.loads(manifest_file.read_text(encoding="utf-8"))
+            except (OSError, ValueError) as error:
+                message = f"unreadable parts manifest ({error}); remove the folder to start over"
+                raise InputError(message, folder) from None
+            if manifest.get("config_hash") != digest or manifest.get("schema_version") != SCHEMA_VERSION:
+                raise InputError(
+                    f"holds parts of an unfinished extraction with another configuration "
+                    f"(config_hash {manifest.get('config_hash')}, this run {digest}); rerun with the same "
+                    "options to resume it, or remove the folder to start over",
+                    folder,
+                )
+            for stale in folder.glob("*.tmp"):
+                stale.unlink()
+            return folder
+        if any(folder.glob("*.h5")):
+            raise InputError("holds part files but no manifest; remove the folder to start over", folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "config": json.loads(config_json),
+        "config_hash": digest,
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+    }
+    _write_atomic(manifest_file, (json.dumps(manifest, sort_keys=True, indent=2) + "\n").encode("utf-8"))
+    return folder
+
+
+def part_path(folder: Path, video_id: str) -> Path:
+    """The finished part file of one video."""
+    return Path(folder) / f"{video_id}.h5"
+
+
+def _fsync(path: Path) -> None:
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    temporary = Path(f"{path}.tmp")
+    temporary.write_bytes(data)
+    _fsync(temporary)
+    os.replace(temporary, path)
+
+
+def _check_name(name: str, what: str) -> str:
+    if not name or "/" in name or name in (".", ".."):
+        raise InputError(f"{what} {name!r} cannot name an HDF5 group")
+    return name
+
+
+def _write_array(group: h5py.Group, name: str, values: np.ndarray, dtype: Any) -> None:
+    values = np.ascontiguousarray(values, dtype=dtype)
+    options = {}
+    if values.size >= COMPRESSION_MIN_ELEMENTS:
+        options = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+    group.create_dataset(name, data=values, track_times=False, **options)
+
+
+def track_index_row(video_id: str, track: Track) -> dict[str, Any]:
+    """The index row of one track (without its split): extent and targets."""
+    frames = np.asarray(track.frames, dtype=np.int64)
+    attributes = track.attributes or {}
+    cross = track.behaviour.get("cross") if track.kind == "beh" else None
+    crossing_frames = frames[np.asarray(cross) == 1] if cross is not None else frames[:0]
+    crossing_point = int(attributes.get("crossing_point", -1))
+    hits = np.flatnonzero(frames == crossing_point) if crossing_point >= 0 else []
+    return {
+        "video": video_id,
+        "track": track.track_id,
+        "kind": track.kind,
+        "first_frame": int(frames[0]) if len(frames) else -1,
+        "last_frame": int(frames[-1]) if len(frames) else -1,
+        "n_frames": int(len(frames)),
+        "crosses": bool(len(crossing_frames)),
+        "crossing_onset": int(crossing_frames[0]) if len(crossing_frames) else None,
+        "crossing": int(attributes.get("crossing", -1)),
+        "crossing_point": crossing_point,
+        "crossing_point_index": int(hits[0]) if len(hits) else -1,
+        "decision_point": int(attributes.get("decision_point", -1)),
+        "old_id": track.old_id or "",
+    }
+
+
+def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any], mode: FeatureMode) -> None:
+    """Refuse arrays whose shapes break the layout: an extractor bug, not bad input."""
+    length = len(arrays["frames"])
+    count = len(arrays["object_class"])
+    expected = {
+        "frames": (length,),
+        "boxes": (length, 4),
+        "pedestrian": (length, len(mode.pedestrian_fields)),
+        "object_offsets": (length + 1,),
+        "object_features": (count, len(mode.object_fields)),
+        "object_spatial": (count, len(SPATIAL_FIELDS)),
+        "object_class": (count,),
+    }
+    for name, shape in expected.items():
+        if np.shape(arrays[name]) != shape:
+            raise ValueError(f"{video_id}/{track_id}: {name} has shape {np.shape(arrays[name])}, expected {shape}")
+    if arrays["object_offsets"][0] != 0 or arrays["object_offsets"][-1] != count:
+        raise ValueError(f"{video_id}/{track_id}: object_offsets do not span the {count} objects")
+    for name, values in arrays["labels"].items():
+        if np.shape(values) != (length,):
+            raise ValueError(f"{video_id}/{track_id}: label {name} has shape {np.shape(values)}, expected ({length},)")
+
+
+def write_video_part(folder: Path, video: Video, features: Mapping[str, Any], mode: FeatureMode, digest: str) -> Path:
+    """Write one video's arrays and index rows to its part file (temp name, then os.replace)."""
+    video_id = _check_name(video.video_id, "video id")
+    context = np.asarray(features["context"], dtype=np.float32)
+    if context.shape != (video.n_frames, len(mode.context_fields)):
+        expected = (video.n_frames, len(mode.context_fields))
+        raise ValueError(f"{video_id}: context has shape {context.shape}, expected {expected}")
+    rows = [track_index_row(video_id, track) for track in video.tracks]
+    final = part_path(folder, video_id)
+    temporary = Path(f"{final}.tmp")
+    with h5py.File(temporary, "w") as part:
+        part.attrs["config_hash"] = digest
+        part.attrs["clipped_boxes"] = int(video.clipped_boxes)
+        part.attrs["index_json"] = canonical_json(rows)
+        group = part.create_group(f"videos/{video_id}")
+        for name, value in (("width", video.width), ("height", video.height), ("n_frames", video.n_frames)):
+            group.attrs[name] = int(value)
+        group.attrs["fps"] = float(video.fps)
+        group.attrs["clipped_boxes"] = int(video.clipped_boxes)
+        _write_array(group, "context", context, np.float32)
+        tracks = group.create_group("tracks")
+        for track in video.tracks:
+            arrays = features["tracks"][track.track_id]
+            _check_track_arrays(video_id, track.track_id, arrays, mode)
+            node = tracks.create_group(_check_name(track.track_id, "track id"))
+            for name, dtype in TRACK_ARRAYS.items():
+                _write_array(node, name, arrays[name], dtype)
+            labels = node.create_group("labels")
+            for name in sorted(arrays["labels"]):
+                _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
+        group.attrs["complete"] = True
+    _fsync(temporary)
+    os.replace(temporary, final)
+    return final
+
+
+def open_part(path: Path) -> h5py.File:
+    """Open a finished part for reading; a damaged one is an input error naming it."""
+    if not h5py.is_hdf5(path):
+        raise InputError("unreadable part file; remove it and rerun to extract that video again", path)
+    return h5py.File(path, "r")
+
+
+def part_fps(folder: Path, video_id: str) -> float:
+    """The fps of one finished video."""
+    with open_part(part_path(folder, video_id)) as part:
+        return float(part[f"videos/{video_id}"].attrs["fps"])
+
+
+def root_attributes(mode: FeatureMode, dataset: str, config_json: str, fps: float) -> dict[str, Any]:
+    """Root attributes of a cache, `complete` and `index_sha256` aside (set last)."""
+    return {
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "dataset": dataset,
+        "mode": mode.name,
+        "encoder": mode.encoder,
+        "weights": mode.weights,
+        "preprocessing": canonical_json(mode.preprocessing),
+        "spatial_fields": canonical_json(list(SPATIAL_FIELDS)),
+        "pedestrian_fields": canonical_json(list(mode.pedestrian_fields)),
+        "context_fields": canonical_json(list(mode.context_fields)),
+        "object_fields": canonical_json(list(mode.object_fields)),
+        "object_classes": canonical_json(list(mode.object_classes)),
+        "config_json": config_json,
+        "config_hash": config_hash(config_json),
+        "fps": float(fps),
+        "stipgraph_version": stipgraph.__version__,
+    }
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def assemble_cache(
+    folder: Path, out: Path, video_ids: Sequence[str], splits: Mapping[str, str], attributes: Mapping[str, Any]
+) -> tuple[Path, int]:
+    """Join the parts of `video_ids` (sorted) into `X.h5` + `X.parquet`, then drop the parts.
+
+    Both files are written under `.tmp` names and renamed only once complete; the HDF5 file
+    records the SHA-256 of its Parquet index so a mismatched pair is detected. Returns the
+    cache path and the number of clipped boxes over all videos.
+    """
+    out = Path(out)
+    index_file = index_path(out)
+    h5_tmp, index_tmp = Path(f"{out}.tmp"), Path(f"{index_file}.tmp")
+    digest = attributes["config_hash"]
+    rows: list[dict[str, Any]] = []
+    clipped = 0
+    with h5py.File(h5_tmp, "w") as cache:
+        for name, value in attributes.items():
+            cache.attrs[name] = value
+        cache.attrs["complete"] = False
+        videos = cache.create_group("videos")
+        for video_id in sorted(video_ids):
+            path = part_path(folder, video_id)
+            with open_part(path) as part:
+                if part.attrs.get("config_hash") != digest:
+                    found = part.attrs.get("config_hash")
+                    raise InputError(f"part of another configuration ({found}, expected {digest})", path)
+                part.copy(part[f"videos/{video_id}"], videos, name=video_id)
+                clipped += int(part.attrs["clipped_boxes"])
+                split = splits.get(video_id, "none")
+                rows += [dict(row, split=split) for row in json.loads(part.attrs["index_json"])]
+        pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), index_tmp)
+        cache.attrs["index_sha256"] = _file_sha256(index_tmp)
+        cache.attrs["complete"] = True
+    _fsync(h5_tmp)
+    _fsync(index_tmp)
+    os.replace(index_tmp, index_file)
+    os.replace(h5_tmp, out)
+    shutil.rmtree(folder)
+    return out, clipped

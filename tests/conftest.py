@@ -1,0 +1,76 @@
+"""Shared fixtures: the real JAAD annotations, a small copy of nine of its videos, a tiny cache."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable, Sequence
+
+import pytest
+
+from stipgraph.datasets.jaad import annotation_path
+
+JAAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "jaad"
+"""`../shared/data/jaad` beside the checkout: the JAAD 2.0 annotations of 206 videos."""
+
+SMALL_TRAIN = ("video_0012", "video_0157", "video_0198", "video_0325", "video_0335", "video_0342")
+SMALL_VAL = ("video_0073", "video_0181", "video_0263")
+"""Short videos, each with a behaviour track long enough for a 30+30 window and for the
+benchmark (cut length >= 76); together they hold crossing, non-crossing and irrelevant
+tracks, bystanders, group boxes and occlusion."""
+
+ANNOTATION_KINDS = ("annotations", "attributes", "traffic", "vehicle")
+
+
+def copy_jaad_videos(
+    source: Path, dest: Path, train: Sequence[str] = (), val: Sequence[str] = (), unsplit: Sequence[str] = ()
+) -> Path:
+    """A JAAD root at `dest` with the four annotation files of the given videos and split files
+    listing `train` and `val` (videos in `unsplit` are copied but in no split)."""
+    for video_id in (*train, *val, *unsplit):
+        for kind in ANNOTATION_KINDS:
+            target = annotation_path(dest, kind, video_id)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(annotation_path(source, kind, video_id), target)
+    splits = dest / "split_ids" / "default"
+    splits.mkdir(parents=True, exist_ok=True)
+    for name, videos in (("train", train), ("val", val)):
+        (splits / f"{name}.txt").write_text("".join(f"{v}\n" for v in videos), encoding="utf-8")
+    return dest
+
+
+@pytest.fixture(scope="session")
+def jaad_root() -> Path:
+    """The shared JAAD annotations; a missing folder fails the test run, it is not skipped."""
+    if not (JAAD_ROOT / "annotations").is_dir() or not (JAAD_ROOT / "split_ids" / "default").is_dir():
+        pytest.fail(
+            f"JAAD annotations not found at {JAAD_ROOT}: the tests need ../shared/data/jaad "
+            "(annotations*/ and split_ids/default/) beside the repository",
+            pytrace=False,
+        )
+    return JAAD_ROOT
+
+
+@pytest.fixture(scope="session")
+def make_jaad_root(jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    """Factory: `make_jaad_root(train=[...], val=[...], unsplit=[...])` -> a fresh JAAD root copy."""
+
+    def make(train: Sequence[str] = (), val: Sequence[str] = (), unsplit: Sequence[str] = ()) -> Path:
+        return copy_jaad_videos(jaad_root, tmp_path_factory.mktemp("jaad"), train, val, unsplit)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def small_jaad_root(make_jaad_root: Callable[..., Path]) -> Path:
+    """Six train and three val real JAAD videos (`SMALL_TRAIN`, `SMALL_VAL`); treat as read-only."""
+    return make_jaad_root(train=SMALL_TRAIN, val=SMALL_VAL)
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(small_jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A geometry cache of `small_jaad_root` written through `run_features`; treat as read-only."""
+    from stipgraph.extract.run import FeaturesConfig, run_features
+
+    out = tmp_path_factory.mktemp("tiny_cache") / "jaad.h5"
+    return run_features(FeaturesConfig(dataset="jaad", root=small_jaad_root, out=out, progress=False))
