@@ -14,9 +14,35 @@ from stipgraph.errors import InputError
 
 NAME = "jaad"
 
+MAX_FRAMES = 1_000_000
+"""Largest frame count accepted (about 9 hours at 30 fps); per-frame arrays are this long."""
+
+MAX_IMAGE_SIDE = 100_000
+"""Largest image width or height accepted, in pixels."""
+
+INTEGER_RANGES = {
+    "crossing": (-1, 1),
+    "num_lanes": (0, 10_000),
+    "group_size": (0, 10_000),
+}
+"""Inclusive bounds of the per-track integer attributes; the frame-valued ones are -1 or a frame."""
+
+FRAME_ATTRIBUTES = ("crossing_point", "decision_point")
+
 
 def _manifest() -> dict:
     return load_manifest(NAME)
+
+
+def _show(value: object, limit: int = 60) -> str:
+    """repr of a value for a one-line message, cut to about `limit` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _label(text: str) -> str:
+    """An identifier from the file as it goes into a record name: verbatim when short and printable."""
+    return text if text.isprintable() and len(text) <= 60 else _show(text)
 
 
 def annotation_path(root: Path, kind: str, video_id: str) -> Path:
@@ -65,13 +91,24 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
         path = folder / f"{split}.txt"
         if not path.exists():
             continue
-        for line_number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        try:
+            text = path.read_text(encoding="utf-8-sig", errors="replace")
+        except OSError as error:
+            raise InputError(f"unreadable ({error})", path) from None
+        for line_number, line in enumerate(text.splitlines(), 1):
             video_id = line.strip()
             if not video_id:
                 continue
             if video_id not in available:
                 raise InputError(
-                    f"names video {video_id!r} but {annotation_path(root, 'annotations', video_id)} is missing",
+                    f"names video {_show(video_id)} but "
+                    f"{annotation_path(root, 'annotations', _label(video_id))} is missing",
+                    path,
+                    f"line {line_number}",
+                )
+            if splits.get(video_id, split) != split:
+                raise InputError(
+                    f"names video {_show(video_id)}, which {splits[video_id]}.txt names too",
                     path,
                     f"line {line_number}",
                 )
@@ -82,14 +119,16 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
 def _parse(path: Path, root_tag: str) -> ET.Element:
     if not path.exists():
         raise InputError("annotation file is missing", path)
+    if not path.is_file():
+        raise InputError("annotation path is not a regular file", path)
     try:
         element = ET.parse(path).getroot()
     except ET.ParseError as error:
         raise InputError(f"malformed XML ({error})", path) from None
-    except (OSError, UnicodeDecodeError, ValueError) as error:
+    except (OSError, LookupError, ValueError) as error:
         raise InputError(f"unreadable ({error})", path) from None
     if element.tag != root_tag:
-        raise InputError(f"root element is <{element.tag}>, expected <{root_tag}>", path)
+        raise InputError(f"root element is <{_label(element.tag)}>, expected <{root_tag}>", path)
     return element
 
 
@@ -102,7 +141,7 @@ def _encode(vocabulary: str, value: str | None, path: Path, record: str) -> int:
         return int(ignored[value])
     words = manifest["vocabularies"][vocabulary]
     if value not in words:
-        raise InputError(f"{vocabulary} value {value!r} is not one of {words}", path, record)
+        raise InputError(f"{vocabulary} value {_show(value)} is not one of {words}", path, record)
     return words.index(value)
 
 
@@ -110,9 +149,9 @@ def _int(value: str | None, path: Path, record: str, name: str) -> int:
     try:
         number = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
-        raise InputError(f"{name} is {value!r}, not a number", path, record) from None
+        raise InputError(f"{name} is {_show(value)}, not a number", path, record) from None
     if not math.isfinite(number) or number != int(number) or abs(number) > 2**31:
-        raise InputError(f"{name} is {value!r}, not an integer", path, record)
+        raise InputError(f"{name} is {_show(value)}, not an integer", path, record)
     return int(number)
 
 
@@ -120,9 +159,9 @@ def _float(value: str | None, path: Path, record: str, name: str) -> float:
     try:
         number = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
-        raise InputError(f"{name} is {value!r}, not a number", path, record) from None
+        raise InputError(f"{name} is {_show(value)}, not a number", path, record) from None
     if not math.isfinite(number) or abs(number) > 1e7:
-        raise InputError(f"{name} is {value!r}, not a finite coordinate", path, record)
+        raise InputError(f"{name} is {_show(value)}, not a finite coordinate", path, record)
     return number
 
 
@@ -135,6 +174,12 @@ def _task(annotations: ET.Element, path: Path) -> tuple[int, int, int, dict[str,
     height = _int(task.findtext("original_size/height"), path, "meta/task/original_size", "height")
     if n_frames <= 0 or width <= 0 or height <= 0:
         raise InputError(f"size {n_frames} frames {width}x{height} is not positive", path, "meta/task")
+    if n_frames > MAX_FRAMES or max(width, height) > MAX_IMAGE_SIDE:
+        raise InputError(
+            f"size {n_frames} frames {width}x{height} exceeds {MAX_FRAMES} frames or {MAX_IMAGE_SIDE} pixels",
+            path,
+            "meta/task",
+        )
     scene = {}
     for name in ("time_of_day", "weather", "location"):
         text = task.findtext(f"video_attributes/{name}")
@@ -144,11 +189,12 @@ def _task(annotations: ET.Element, path: Path) -> tuple[int, int, int, dict[str,
 
 def _read_track(
     element: ET.Element, index: int, n_frames: int, width: int, height: int, path: Path
-) -> tuple[Track, int] | None:
+) -> tuple[Track | None, int]:
+    """One <track> as a Track (None when no box is left) and its number of clipped boxes."""
     label = element.get("label")
     kinds = _manifest()["track_labels"]
     if label not in kinds:
-        raise InputError(f"track label {label!r} is not one of {sorted(kinds)}", path, f"track {index}")
+        raise InputError(f"track label {_show(label)} is not one of {sorted(kinds)}", path, f"track {index}")
     kind = kinds[label]
     frames, boxes, occlusion = [], [], []
     behaviour: dict[str, list[int]] = {name: [] for name in BEHAVIOUR_NAMES} if kind == "beh" else {}
@@ -159,7 +205,7 @@ def _read_track(
         if box.get("outside", "0") == "1":
             continue
         frame = _int(box.get("frame"), path, record, "frame")
-        record = f"track {track_id or index} frame {frame}"
+        record = f"track {_label(track_id) if track_id else index} frame {frame}"
         if not 0 <= frame < n_frames:
             raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
         x1, y1, x2, y2 = (_float(box.get(k), path, record, k) for k in ("xtl", "ytl", "xbr", "ybr"))
@@ -170,7 +216,7 @@ def _read_track(
         if track_id is None:
             track_id, old_id = box_id, attributes.get("old_id", "").strip()
         elif box_id != track_id:
-            raise InputError(f"id changes from {track_id!r} to {box_id!r} inside one track", path, record)
+            raise InputError(f"id changes from {_show(track_id)} to {_show(box_id)} inside one track", path, record)
         if x2 < x1 or y2 < y1:
             raise InputError(f"box ({x1}, {y1}, {x2}, {y2}) has negative size", path, record)
         cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
@@ -188,13 +234,13 @@ def _read_track(
         occlusion.append(occ)
         for name in behaviour:
             behaviour[name].append(_encode(name, attributes.get(name), path, record))
-    if track_id is None:
-        return None
+    if track_id is None or not frames:
+        return None, clipped
     order = np.argsort(np.asarray(frames, dtype=np.int64), kind="stable")
     frames_array = np.asarray(frames, dtype=np.int32)[order]
     if len(frames_array) > 1 and np.any(np.diff(frames_array) == 0):
         duplicate = int(frames_array[1:][np.diff(frames_array) == 0][0])
-        raise InputError(f"two boxes for frame {duplicate}", path, f"track {track_id}")
+        raise InputError(f"two boxes for frame {duplicate}", path, f"track {_label(track_id)}")
     track = Track(
         track_id=track_id,
         kind=kind,
@@ -207,7 +253,9 @@ def _read_track(
     return track, clipped
 
 
-def _read_attributes(root: Path, video_id: str) -> dict[str, dict[str, int]]:
+def _read_attributes(root: Path, video_id: str, n_frames: int) -> dict[str, dict[str, int]]:
+    """Per-track attributes by track id; `n_frames` (from the main file) bounds the frame-valued ones."""
+    source = annotation_path(root, "annotations", video_id)
     path = annotation_path(root, "attributes", video_id)
     element = _parse(path, "ped_attributes")
     manifest = _manifest()
@@ -215,16 +263,28 @@ def _read_attributes(root: Path, video_id: str) -> dict[str, dict[str, int]]:
     vocabularies = manifest["vocabularies"]
     result: dict[str, dict[str, int]] = {}
     for index, pedestrian in enumerate(element.findall("pedestrian")):
-        track_id = pedestrian.get("id")
-        record = f"pedestrian {track_id or index}"
+        track_id = (pedestrian.get("id") or "").strip()
+        record = f"pedestrian {_label(track_id) if track_id else index}"
         if not track_id:
             raise InputError("pedestrian has no id", path, record)
+        if track_id in result:
+            raise InputError(f"pedestrian id {_show(track_id)} occurs twice", path, record)
         values: dict[str, int] = {}
         for name, text in pedestrian.attrib.items():
             if name in ("id", "old_id"):
                 continue
             if name in integers:
                 values[name] = _int(text, path, record, name)
+                if name in FRAME_ATTRIBUTES:
+                    if not (values[name] == -1 or 0 <= values[name] < n_frames):
+                        raise InputError(
+                            f"{name} is {values[name]}, not -1 or one of the {n_frames} frames {source} gives",
+                            path,
+                            record,
+                        )
+                low, high = INTEGER_RANGES.get(name, (-(2**31), 2**31))
+                if not low <= values[name] <= high:
+                    raise InputError(f"{name} is {values[name]}, expected {low}..{high}", path, record)
             elif name in vocabularies:
                 values[name] = _encode(name, text, path, record)
         result[track_id] = values
@@ -232,6 +292,8 @@ def _read_attributes(root: Path, video_id: str) -> dict[str, dict[str, int]]:
 
 
 def _read_context(root: Path, video_id: str, n_frames: int) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """Per-frame traffic and ego-vehicle arrays, and the road type; frames must lie in the main file's size."""
+    source = annotation_path(root, "annotations", video_id)
     manifest = _manifest()
     context = {name: np.zeros(n_frames, dtype=np.int8) for name in manifest["binary_traffic_flags"]}
     context["traffic_light"] = np.zeros(n_frames, dtype=np.int8)
@@ -247,7 +309,7 @@ def _read_context(root: Path, video_id: str, n_frames: int) -> tuple[dict[str, n
         frame = _int(element.get("id"), path, "frame", "frame id")
         record = f"frame {frame}"
         if not 0 <= frame < n_frames:
-            raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
+            raise InputError(f"frame {frame} is outside the {n_frames} frames {source} gives", path, record)
         for name in manifest["binary_traffic_flags"]:
             value = _int(element.get(name, "0"), path, record, name)
             if value not in (0, 1):
@@ -262,7 +324,7 @@ def _read_context(root: Path, video_id: str, n_frames: int) -> tuple[dict[str, n
         frame = _int(element.get("id"), path, "frame", "frame id")
         record = f"frame {frame}"
         if not 0 <= frame < n_frames:
-            raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
+            raise InputError(f"frame {frame} is outside the {n_frames} frames {source} gives", path, record)
         context["vehicle_action"][frame] = _encode("vehicle_action", element.get("action"), path, record)
         seen_vehicle[frame] = True
     context["traffic_known"] = seen_traffic.astype(np.int8)
@@ -280,16 +342,15 @@ def read_video(root: Path, video_id: str) -> Video:
     clipped = 0
     seen: set[str] = set()
     for index, element in enumerate(annotations.findall("track")):
-        result = _read_track(element, index, n_frames, width, height, path)
-        if result is None:
+        track, track_clipped = _read_track(element, index, n_frames, width, height, path)
+        clipped += track_clipped
+        if track is None:
             continue
-        track, track_clipped = result
         if track.track_id in seen:
             raise InputError(f"track id {track.track_id!r} occurs twice", path, f"track {index}")
         seen.add(track.track_id)
-        clipped += track_clipped
         tracks.append(track)
-    attributes = _read_attributes(root, video_id)
+    attributes = _read_attributes(root, video_id, n_frames)
     for track in tracks:
         if track.kind == "beh":
             track.attributes = dict(attributes.get(track.track_id, {}))
