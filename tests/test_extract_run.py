@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -19,6 +21,7 @@ from stipgraph.errors import InputError
 from stipgraph.extract import cache_writer
 from stipgraph.extract.cache_writer import index_path, lock_path, parts_dir
 from stipgraph.extract.run import FeaturesConfig, run_features
+from stipgraph.graphmodel.cache_reader import open_cache
 
 
 def cfg(root, out, **options) -> FeaturesConfig:
@@ -119,9 +122,10 @@ def test_crash_during_assembly_is_resumed(small_jaad_root, tmp_path, clean_cache
         raise OSError("disk full")
 
     monkeypatch.setattr(cache_writer.pq, "write_table", crash)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(InputError, match="disk full") as error:
         run_features(cfg(small_jaad_root, out))
-    assert not out.exists() and Path(f"{out}.tmp").exists()
+    assert str(out) in str(error.value)
+    assert not out.exists() and not Path(f"{out}.tmp").exists() and parts_dir(out).is_dir()
     monkeypatch.undo()
     calls = count_calls(monkeypatch)
     run_features(cfg(small_jaad_root, out))
@@ -252,3 +256,122 @@ def test_clipped_boxes_are_reported_in_one_warning_line(make_jaad_root, tmp_path
     run_features(cfg(root, tmp_path / "c.h5"))
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["warning: 2 boxes extended past the image and were clipped to it"]
+
+
+def _no_space(*args, **kwargs):
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_output_under_a_file_is_one_input_error(small_jaad_root, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("in the way")
+    for out in (blocker / "c.h5", blocker / "deeper" / "c.h5"):
+        with pytest.raises(InputError) as error:
+            run_features(cfg(small_jaad_root, out, videos=["video_0198"]))
+        assert str(blocker) in str(error.value) and "\n" not in str(error.value)
+    assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == "in the way"
+
+
+def test_cli_reports_an_unwritable_output_in_one_line(small_jaad_root, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    command = [sys.executable, "-m", "stipgraph.cli", "features", "--dataset", "jaad", "--root", str(small_jaad_root),
+               "--out", str(blocker / "c.h5"), "--no-progress"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.count("\n") == 1 and str(blocker) in result.stderr
+
+
+def permissions_enforced(folder: Path) -> bool:
+    """False where a read-only folder can still be written to (root, CAP_DAC_OVERRIDE)."""
+    probe = folder / "probe"
+    probe.mkdir()
+    probe.chmod(0o555)
+    try:
+        (probe / "file").touch()
+    except PermissionError:
+        return True
+    finally:
+        probe.chmod(0o755)
+        shutil.rmtree(probe)
+    return False
+
+
+def test_read_only_folder_is_one_input_error_and_keeps_the_cache(small_jaad_root, tmp_path):
+    if not permissions_enforced(tmp_path):
+        pytest.skip("this user ignores file permissions (root); the test under a file covers it")
+    folder = tmp_path / "ro"
+    out = run_features(cfg(small_jaad_root, folder / "c.h5", videos=["video_0198"]))
+    before = out.read_bytes(), index_path(out).read_bytes()
+    folder.chmod(0o555)
+    try:
+        with pytest.raises(InputError, match="cannot write the feature cache") as error:
+            run_features(cfg(small_jaad_root, out, videos=["video_0198"]))
+        assert str(folder) in str(error.value)
+    finally:
+        folder.chmod(0o755)
+    assert (out.read_bytes(), index_path(out).read_bytes()) == before
+    assert sorted(p.name for p in folder.iterdir()) == ["c.h5", "c.parquet"]
+
+
+def test_full_disk_while_writing_a_part_keeps_finished_parts_and_the_old_cache(
+    small_jaad_root, tmp_path, clean_cache, monkeypatch
+):
+    out = tmp_path / "c.h5"
+    shutil.copyfile(clean_cache, out)
+    shutil.copyfile(index_path(clean_cache), index_path(out))
+    videos = jaad.list_videos(small_jaad_root)
+    real = cache_writer._write_array
+
+    def write_array(group, name, values, dtype):
+        if group.name.startswith(f"/videos/{videos[2]}"):
+            _no_space()
+        return real(group, name, values, dtype)
+
+    monkeypatch.setattr(cache_writer, "_write_array", write_array)
+    with pytest.raises(InputError, match="No space left on device") as error:
+        run_features(cfg(small_jaad_root, out))
+    assert str(cache_writer.part_path(parts_dir(out), videos[2])) in str(error.value)
+    assert out.read_bytes() == clean_cache.read_bytes()  # the complete cache is untouched
+    assert index_path(out).read_bytes() == index_path(clean_cache).read_bytes()
+    assert sorted(p.name for p in parts_dir(out).iterdir()) == ["manifest.json", *(f"{v}.h5" for v in videos[:2])]
+    assert not lock_path(out).exists()
+    monkeypatch.undo()
+    calls = count_calls(monkeypatch)
+    run_features(cfg(small_jaad_root, out))
+    assert calls == videos[2:] and out.read_bytes() == clean_cache.read_bytes()
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_real_full_disk_at_assembly_keeps_the_old_cache_and_every_part(
+    small_jaad_root, tmp_path, clean_cache, monkeypatch
+):
+    """`X.h5.tmp` is made a link to /dev/full, where every write fails with ENOSPC."""
+    out = tmp_path / "c.h5"
+    old = run_features(cfg(small_jaad_root, out, videos=["video_0198"]))
+    before = old.read_bytes(), index_path(old).read_bytes()
+    Path(f"{out}.tmp").symlink_to("/dev/full")
+    with pytest.raises(InputError, match="No space left on device") as error:
+        run_features(cfg(small_jaad_root, out))
+    assert str(out) in str(error.value) and "\n" not in str(error.value)
+    assert (out.read_bytes(), index_path(out).read_bytes()) == before
+    with open_cache(out) as cache:
+        assert cache.videos() == ["video_0198"]
+    assert not os.path.lexists(f"{out}.tmp") and Path("/dev/full").exists()
+    assert len(list(parts_dir(out).glob("*.h5"))) == len(jaad.list_videos(small_jaad_root))
+    calls = count_calls(monkeypatch)
+    run_features(cfg(small_jaad_root, out))
+    assert calls == [] and out.read_bytes() == clean_cache.read_bytes()
+
+
+def test_full_disk_for_the_lock_or_the_manifest_is_one_input_error(small_jaad_root, tmp_path, monkeypatch):
+    out = tmp_path / "c.h5"
+    monkeypatch.setattr(cache_writer, "_write_atomic", _no_space)
+    with pytest.raises(InputError, match="No space left on device") as error:
+        run_features(cfg(small_jaad_root, out))
+    assert str(parts_dir(out)) in str(error.value) and not lock_path(out).exists()
+    monkeypatch.undo()
+    monkeypatch.setattr(cache_writer.os, "open", _no_space)
+    with pytest.raises(InputError, match="No space left on device") as error:
+        run_features(cfg(small_jaad_root, out))
+    assert str(lock_path(out)) in str(error.value)

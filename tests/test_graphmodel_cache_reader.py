@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 
 import h5py
@@ -13,7 +14,7 @@ import pytest
 
 from stipgraph.datasets import jaad
 from stipgraph.errors import InputError
-from stipgraph.extract.cache_writer import index_path
+from stipgraph.extract.cache_writer import attributes_digest, index_path
 from stipgraph.extract.geometry import extract_video
 from stipgraph.extract.run import FeaturesConfig, run_features
 from stipgraph.graphmodel.cache_reader import FeatureCache, TrackArrays, open_cache
@@ -149,7 +150,7 @@ def _edit_root(path, **attributes):
     [
         ({"schema": "someone-elses-cache"}, "not a stipgraph feature cache"),
         ({"schema": None}, "not a stipgraph feature cache"),
-        ({"schema_version": 2}, "schema version 2"),
+        ({"schema_version": 1}, "schema version 1, this stipgraph reads 2"),
         ({"complete": False}, "incomplete cache"),
         ({"pedestrian_fields": "not json ["}, "pedestrian_fields"),
         ({"index_sha256": "0" * 64}, "does not belong"),
@@ -204,3 +205,57 @@ def test_open_cache_returns_a_feature_cache(tiny_cache):
         assert isinstance(cache, FeatureCache) and len(cache.index) == len(cache.track_targets())
     finally:
         cache.close()
+
+
+def _edit_and_restamp(path, **attributes):
+    """Edit root attributes and rewrite `attributes_sha256`, as a writer with that bug would."""
+    _edit_root(path, **attributes)
+    with h5py.File(path, "r+") as cache:
+        cache.attrs["attributes_sha256"] = attributes_digest(cache.attrs)
+
+
+def test_root_attributes_under_their_checksum_are_refused(tiny_cache, tmp_path):
+    path = copy_cache(tiny_cache, tmp_path)
+    _edit_root(path, fps=25.0)
+    with pytest.raises(InputError, match="root attributes differ from what was written"):
+        open_cache(path)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ("drop_video", "video groups differ from the videos attribute"),
+        ("n_videos", "videos / n_videos"),
+        ("n_tracks", "the cache says n_tracks"),
+        ("config_hash", "config_hash is not the hash of config_json"),
+        ("shard", "is not a shard description"),
+    ],
+)
+def test_inconsistent_root_attributes_are_refused(tiny_cache, tmp_path, change, message):
+    path = copy_cache(tiny_cache, tmp_path)
+    with open_cache(path) as cache:
+        videos, n_tracks = cache.videos(), len(cache.index)
+    edits = {
+        "drop_video": {"videos": json.dumps(videos[1:]), "n_videos": len(videos) - 1},
+        "n_videos": {"n_videos": len(videos) + 1},
+        "n_tracks": {"n_tracks": n_tracks + 1},
+        "config_hash": {"config_hash": "0" * 16},
+        "shard": {"shard": json.dumps({"index": 4, "count": 3, "n_videos_total": 9, "videos_sha256": ""})},
+    }[change]
+    _edit_and_restamp(path, **edits)
+    with pytest.raises(InputError, match=message):
+        open_cache(path)
+
+
+def test_arrays_are_checked_when_read_not_on_open(tiny_cache, tmp_path):
+    path = copy_cache(tiny_cache, tmp_path)
+    with h5py.File(path, "r+") as cache:
+        video = sorted(cache["videos"])[0]
+        context = cache[f"videos/{video}/context"]
+        context[0, 0] += 1.0
+    with open_cache(path) as cache:
+        with pytest.raises(InputError, match=f"videos/{video}: checksum mismatch in array 'context'"):
+            cache.load_context(video)
+        assert cache.load_context(cache.videos()[1]).shape[1] == cache.context_dim
+    with pytest.raises(InputError, match=f"videos/{video}: checksum mismatch in array 'context'"):
+        open_cache(path, verify="full")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno as errno_codes
 import hashlib
 import json
 import os
@@ -10,7 +11,7 @@ import socket
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -23,7 +24,7 @@ from stipgraph.errors import InputError
 from stipgraph.extract.spatial import SPATIAL_FIELDS
 
 SCHEMA = "stipgraph-cache"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 TRACK_ARRAYS = {
     "frames": np.int32,  # (L,)
@@ -57,6 +58,16 @@ INDEX_SCHEMA = pa.schema(
 )
 """Columns of `X.parquet`, one row per track; `crossing_onset` is the only nullable one."""
 
+ARRAY_DIGESTS = "array_sha256"
+"""Attribute of a video group (`context`) and of each track group (its arrays, `labels/<name>`
+included): JSON object, array name -> `array_digest` of the array."""
+VIDEO_DIGEST = "sha256"
+"""Attribute of a video group: `video_digest`, which chains the array digests into one value."""
+ATTRIBUTES_DIGEST = "attributes_sha256"
+"""Root attribute: `attributes_digest` of the other root attributes."""
+UNCHAINED_ROOT_ATTRIBUTES = (ATTRIBUTES_DIGEST, "index_sha256", "complete")
+"""Root attributes `attributes_sha256` leaves out: itself, and two that are checked on their own."""
+
 COMPRESSION_MIN_ELEMENTS = 4096  # smaller datasets stay contiguous; larger ones are chunked and
 # deflated (level 1, byte shuffle): deterministic bytes, unlike lzf, whose output can vary run to run
 MANIFEST_NAME = "manifest.json"
@@ -89,6 +100,73 @@ def canonical_json(value: Any) -> str:
 def config_hash(config_json: str) -> str:
     """First 16 hex digits of the SHA-256 of the configuration JSON."""
     return hashlib.sha256(config_json.encode("utf-8")).hexdigest()[:16]
+
+
+def array_digest(values: np.ndarray) -> str:
+    """SHA-256 of `<dtype.str>|<shape as a JSON list>|` followed by the array's C-order bytes."""
+    values = np.ascontiguousarray(values)
+    digest = hashlib.sha256(f"{values.dtype.str}|{canonical_json(list(values.shape))}|".encode("ascii"))
+    digest.update(values.data)
+    return digest.hexdigest()
+
+
+def _attribute_record(attrs: h5py.AttributeManager, exclude: Sequence[str] = ()) -> dict[str, list]:
+    """Attributes as `{name: [dtype.str, value]}`: typed, so an int that became a float differs."""
+    record = {}
+    for name in sorted(attrs):
+        if name not in exclude:
+            value = np.asarray(attrs[name])
+            record[name] = [value.dtype.str, value.tolist()]
+    return record
+
+
+def video_digest(group: h5py.Group, video_id: str) -> str:
+    """SHA-256 of the canonical JSON of a video's id, its attributes (but `sha256`) and every track
+    group's attributes; these hold the array digests, so the value covers every array of the video."""
+    payload = {
+        "attrs": _attribute_record(group.attrs, exclude=(VIDEO_DIGEST,)),
+        "tracks": {track_id: _attribute_record(node.attrs) for track_id, node in group["tracks"].items()},
+        "video": video_id,
+    }
+    return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()
+
+
+def attributes_digest(attrs: h5py.AttributeManager) -> str:
+    """SHA-256 of the canonical JSON of the typed root attributes but `UNCHAINED_ROOT_ATTRIBUTES`."""
+    record = _attribute_record(attrs, exclude=UNCHAINED_ROOT_ATTRIBUTES)
+    return hashlib.sha256(canonical_json(record).encode("utf-8")).hexdigest()
+
+
+def is_true(value: Any) -> bool:
+    """An attribute that is the boolean True (h5py gives numpy booleans)."""
+    return isinstance(value, (bool, np.bool_)) and bool(value)
+
+
+def _reason(error: OSError) -> str:
+    if error.errno:
+        return os.strerror(error.errno)
+    return (error.strerror or str(error) or type(error).__name__).splitlines()[0]
+
+
+def write_error(error: OSError, path: Path) -> InputError:
+    """The one-line InputError for an OSError while writing `path` (or the file the error names)."""
+    if error.errno == errno_codes.ENOSPC:
+        hint = "free some space"
+    elif error.errno in (errno_codes.EACCES, errno_codes.EPERM, errno_codes.EROFS):
+        hint = "check that the folder is writable"
+    else:
+        hint = "check the free space and that the folder is writable"
+    return InputError(f"cannot write the feature cache ({_reason(error)}); {hint} and rerun", error.filename or path)
+
+
+@contextmanager
+def output_errors(path: Path) -> Iterator[None]:
+    """Turn an OSError while writing `path` (full disk, read-only folder, a file in the way) into
+    one InputError naming the path; whatever was complete before stays as it was."""
+    try:
+        yield
+    except OSError as error:
+        raise write_error(error, path) from None
 
 
 def index_path(out: Path) -> Path:
@@ -130,7 +208,8 @@ def extraction_lock(path: Path) -> Iterator[None]:
     """Hold `path` (created with O_EXCL, holding our pid) for the duration of an extraction.
 
     A lock of a live process, or of another host, is refused; a lock whose process is dead (or
-    that cannot be read) is stale and taken over.
+    that cannot be read) is stale and taken over. A lock that cannot be created (read-only
+    folder, full disk) is an InputError naming it.
     """
     path = Path(path)
     payload = canonical_json({"host": socket.gethostname(), "pid": os.getpid()})
@@ -147,8 +226,14 @@ def extraction_lock(path: Path) -> Iterator[None]:
                 ) from None
             path.unlink(missing_ok=True)
             continue
-        with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
-            handle.write(payload)
+        except OSError as error:
+            raise write_error(error, path) from None
+        try:
+            with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
+                handle.write(payload)
+        except OSError as error:
+            path.unlink(missing_ok=True)
+            raise write_error(error, path) from None
         break
     else:
         raise InputError("could not take the extraction lock", path)
@@ -229,12 +314,14 @@ def _check_name(name: str, what: str) -> str:
     return name
 
 
-def _write_array(group: h5py.Group, name: str, values: np.ndarray, dtype: Any) -> None:
+def _write_array(group: h5py.Group, name: str, values: np.ndarray, dtype: Any) -> str:
+    """Write one dataset; returns its `array_digest`."""
     values = np.ascontiguousarray(values, dtype=dtype)
     options = {}
     if values.size >= COMPRESSION_MIN_ELEMENTS:
         options = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
     group.create_dataset(name, data=values, track_times=False, **options)
+    return array_digest(values)
 
 
 def track_index_row(video_id: str, track: Track) -> dict[str, Any]:
@@ -286,38 +373,47 @@ def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any],
 
 
 def write_video_part(folder: Path, video: Video, features: Mapping[str, Any], mode: FeatureMode, digest: str) -> Path:
-    """Write one video's arrays and index rows to its part file (temp name, then os.replace)."""
+    """Write one video's arrays, their digests and its index rows to its part file (temp name,
+    fsync, then os.replace); a failed write leaves no temp file behind."""
     video_id = _check_name(video.video_id, "video id")
     context = np.asarray(features["context"], dtype=np.float32)
     if context.shape != (video.n_frames, len(mode.context_fields)):
         expected = (video.n_frames, len(mode.context_fields))
         raise ValueError(f"{video_id}: context has shape {context.shape}, expected {expected}")
+    for track in video.tracks:
+        _check_track_arrays(video_id, track.track_id, features["tracks"][track.track_id], mode)
+        _check_name(track.track_id, "track id")
     rows = [track_index_row(video_id, track) for track in video.tracks]
     final = part_path(folder, video_id)
     temporary = Path(f"{final}.tmp")
-    with h5py.File(temporary, "w") as part:
-        part.attrs["config_hash"] = digest
-        part.attrs["clipped_boxes"] = int(video.clipped_boxes)
-        part.attrs["index_json"] = canonical_json(rows)
-        group = part.create_group(f"videos/{video_id}")
-        for name, value in (("width", video.width), ("height", video.height), ("n_frames", video.n_frames)):
-            group.attrs[name] = int(value)
-        group.attrs["fps"] = float(video.fps)
-        group.attrs["clipped_boxes"] = int(video.clipped_boxes)
-        _write_array(group, "context", context, np.float32)
-        tracks = group.create_group("tracks")
-        for track in video.tracks:
-            arrays = features["tracks"][track.track_id]
-            _check_track_arrays(video_id, track.track_id, arrays, mode)
-            node = tracks.create_group(_check_name(track.track_id, "track id"))
-            for name, dtype in TRACK_ARRAYS.items():
-                _write_array(node, name, arrays[name], dtype)
-            labels = node.create_group("labels")
-            for name in sorted(arrays["labels"]):
-                _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
-        group.attrs["complete"] = True
-    _fsync(temporary)
-    os.replace(temporary, final)
+    try:
+        with h5py.File(temporary, "w") as part:
+            part.attrs["config_hash"] = digest
+            part.attrs["clipped_boxes"] = int(video.clipped_boxes)
+            part.attrs["index_json"] = canonical_json(rows)
+            group = part.create_group(f"videos/{video_id}")
+            for name, value in (("width", video.width), ("height", video.height), ("n_frames", video.n_frames)):
+                group.attrs[name] = int(value)
+            group.attrs["fps"] = float(video.fps)
+            group.attrs["clipped_boxes"] = int(video.clipped_boxes)
+            context_digest = _write_array(group, "context", context, np.float32)
+            tracks = group.create_group("tracks")
+            for track in video.tracks:
+                arrays = features["tracks"][track.track_id]
+                node = tracks.create_group(track.track_id)
+                digests = {name: _write_array(node, name, arrays[name], dtype) for name, dtype in TRACK_ARRAYS.items()}
+                labels = node.create_group("labels")
+                for name in sorted(arrays["labels"]):
+                    digests[f"labels/{name}"] = _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
+                node.attrs[ARRAY_DIGESTS] = canonical_json(digests)
+            group.attrs[ARRAY_DIGESTS] = canonical_json({"context": context_digest})
+            group.attrs["complete"] = True
+            group.attrs[VIDEO_DIGEST] = video_digest(group, video_id)
+        _fsync(temporary)
+        os.replace(temporary, final)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
     return final
 
 
@@ -334,8 +430,21 @@ def part_fps(folder: Path, video_id: str) -> float:
         return float(part[f"videos/{video_id}"].attrs["fps"])
 
 
-def root_attributes(mode: FeatureMode, dataset: str, config_json: str, fps: float) -> dict[str, Any]:
-    """Root attributes of a cache, `complete` and `index_sha256` aside (set last)."""
+def shard_info(shard: tuple[int, int], selection: Sequence[str]) -> dict[str, Any]:
+    """The `shard` root attribute of shard `i` of `n` (1-based) cut from the sorted `selection`."""
+    index, count = shard
+    return {
+        "count": int(count),
+        "index": int(index),
+        "n_videos_total": len(selection),
+        "videos_sha256": hashlib.sha256(canonical_json(sorted(selection)).encode("utf-8")).hexdigest(),
+    }
+
+
+def root_attributes(
+    mode: FeatureMode, dataset: str, config_json: str, fps: float, shard: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Root attributes of a cache but those `write_cache` derives (videos, counts, digests, complete)."""
     return {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
@@ -352,8 +461,13 @@ def root_attributes(mode: FeatureMode, dataset: str, config_json: str, fps: floa
         "config_json": config_json,
         "config_hash": config_hash(config_json),
         "fps": float(fps),
+        "shard": canonical_json(None if shard is None else dict(shard)),
         "stipgraph_version": stipgraph.__version__,
     }
+
+
+DERIVED_ROOT_ATTRIBUTES = ("videos", "n_videos", "n_tracks", *UNCHAINED_ROOT_ATTRIBUTES)
+"""Root attributes `write_cache` sets itself from what it writes."""
 
 
 def _file_sha256(path: Path) -> str:
@@ -364,42 +478,95 @@ def _file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def assemble_cache(
-    folder: Path, out: Path, video_ids: Sequence[str], splits: Mapping[str, str], attributes: Mapping[str, Any]
-) -> tuple[Path, int]:
-    """Join the parts of `video_ids` (sorted) into `X.h5` + `X.parquet`, then drop the parts.
+VideoSource = tuple[str, h5py.Group, list[dict[str, Any]]]
+"""(video id, its finished `/videos/<id>` group in another file, its index rows with split)."""
 
-    Both files are written under `.tmp` names and renamed only once complete; the HDF5 file
-    records the SHA-256 of its Parquet index so a mismatched pair is detected. Returns the
-    cache path and the number of clipped boxes over all videos.
+
+def _check_video_digest(group: h5py.Group, video_id: str) -> None:
+    """Refuse a finished video group whose `sha256` does not match (a damaged part or shard)."""
+    try:
+        matches = group.attrs.get(VIDEO_DIGEST) == video_digest(group, video_id)
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError, AttributeError):
+        matches = False
+    if not matches:
+        message = "checksum mismatch or unreadable metadata in a finished video; remove that file and rerun"
+        raise InputError(message, group.file.filename, f"videos/{video_id}")
+
+
+def write_cache(
+    out: Path, attributes: Mapping[str, Any], video_ids: Sequence[str], sources: Iterable[VideoSource]
+) -> Path:
+    """Write `X.h5` + `X.parquet` from finished video groups, given in sorted `video_ids` order.
+
+    Root attributes go first (sorted by name, `complete = False`), then each video group is
+    copied after its `sha256` is checked; then the index, the counts, `index_sha256`,
+    `attributes_sha256` and `complete = True`. Both files are written under `.tmp` names,
+    fsynced and renamed (index first) only once complete; on failure the temp files are removed
+    and an existing cache at `out` is untouched.
     """
     out = Path(out)
     index_file = index_path(out)
     h5_tmp, index_tmp = Path(f"{out}.tmp"), Path(f"{index_file}.tmp")
-    digest = attributes["config_hash"]
+    video_ids = sorted(video_ids)
     rows: list[dict[str, Any]] = []
-    clipped = 0
-    with h5py.File(h5_tmp, "w") as cache:
-        for name, value in attributes.items():
-            cache.attrs[name] = value
-        cache.attrs["complete"] = False
-        videos = cache.create_group("videos")
-        for video_id in sorted(video_ids):
-            path = part_path(folder, video_id)
-            with open_part(path) as part:
-                if part.attrs.get("config_hash") != digest:
-                    found = part.attrs.get("config_hash")
-                    raise InputError(f"part of another configuration ({found}, expected {digest})", path)
-                part.copy(part[f"videos/{video_id}"], videos, name=video_id)
-                clipped += int(part.attrs["clipped_boxes"])
-                split = splits.get(video_id, "none")
-                rows += [dict(row, split=split) for row in json.loads(part.attrs["index_json"])]
-        pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), index_tmp)
-        cache.attrs["index_sha256"] = _file_sha256(index_tmp)
-        cache.attrs["complete"] = True
-    _fsync(h5_tmp)
-    _fsync(index_tmp)
-    os.replace(index_tmp, index_file)
-    os.replace(h5_tmp, out)
+    try:
+        with h5py.File(h5_tmp, "w") as cache:
+            values = {name: value for name, value in attributes.items() if name not in DERIVED_ROOT_ATTRIBUTES}
+            values.update(videos=canonical_json(video_ids), n_videos=len(video_ids), complete=False)
+            for name in sorted(values):
+                cache.attrs[name] = values[name]
+            videos = cache.create_group("videos")
+            written = []
+            for video_id, group, video_rows in sources:
+                _check_video_digest(group, video_id)
+                group.file.copy(group, videos, name=video_id)
+                rows += video_rows
+                written.append(video_id)
+            if written != video_ids:
+                raise ValueError(f"video groups came as {written[:3]}..., expected the sorted {video_ids[:3]}...")
+            pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), index_tmp)
+            cache.attrs["n_tracks"] = len(rows)
+            cache.attrs["index_sha256"] = _file_sha256(index_tmp)
+            cache.attrs[ATTRIBUTES_DIGEST] = attributes_digest(cache.attrs)
+            cache.attrs["complete"] = True
+        _fsync(h5_tmp)
+        _fsync(index_tmp)
+        os.replace(index_tmp, index_file)
+        os.replace(h5_tmp, out)
+    except BaseException:
+        h5_tmp.unlink(missing_ok=True)
+        index_tmp.unlink(missing_ok=True)
+        raise
+    return out
+
+
+def _part_sources(
+    folder: Path, video_ids: Sequence[str], digest: str, splits: Mapping[str, str], clipped: list[int]
+) -> Iterator[VideoSource]:
+    for video_id in sorted(video_ids):
+        path = part_path(folder, video_id)
+        with open_part(path) as part:
+            if part.attrs.get("config_hash") != digest:
+                found = part.attrs.get("config_hash")
+                raise InputError(f"part of another configuration ({found}, expected {digest})", path)
+            group = part.get(f"videos/{video_id}")
+            if group is None or not is_true(group.attrs.get("complete")):
+                raise InputError("part file without its complete video; remove it and rerun", path)
+            clipped.append(int(part.attrs["clipped_boxes"]))
+            split = splits.get(video_id, "none")
+            yield video_id, group, [dict(row, split=split) for row in json.loads(part.attrs["index_json"])]
+
+
+def assemble_cache(
+    folder: Path, out: Path, video_ids: Sequence[str], splits: Mapping[str, str], attributes: Mapping[str, Any]
+) -> tuple[Path, int]:
+    """Join the parts of `video_ids` (sorted) into `X.h5` + `X.parquet` (`write_cache`), then drop
+    the parts folder. Returns the cache path and the number of clipped boxes over all videos."""
+    clipped: list[int] = []
+    sources = _part_sources(folder, video_ids, attributes["config_hash"], splits, clipped)
+    try:
+        path = write_cache(out, attributes, video_ids, sources)
+    finally:
+        sources.close()
     shutil.rmtree(folder)
-    return out, clipped
+    return path, sum(clipped)
