@@ -90,19 +90,27 @@ def main(debug: bool) -> None:
 )
 @click.option("--split-type", default="default", show_default=True, help="Which split_ids folder assigns splits.")
 @click.option("--max-objects", type=click.IntRange(1, 64), default=10, show_default=True, help="Object nodes per frame.")
+@click.option("--shard", default=None, metavar="I/N",
+              help="Extract only the I-th of N deterministic shares of the videos (join with merge-cache).")
 @click.option("--no-progress", is_flag=True, help="Hide the per-video progress bar.")
 @guarded
 def features(
-    dataset: str, root: Path, out: Path, mode: str, split_type: str, max_objects: int, no_progress: bool
+    dataset: str,
+    root: Path,
+    out: Path,
+    mode: str,
+    split_type: str,
+    max_objects: int,
+    shard: str | None,
+    no_progress: bool,
 ) -> None:
     """Stage one: read a dataset and write the per-frame feature cache.
 
-    Interrupted runs resume: rerun the same command and finished videos are kept.
+    Every video is processed (splits live in the index). Each finished video is kept on
+    disk, so an interrupted run resumes: rerun the same command.
     """
-    from stipgraph.extract.run import FeaturesConfig, run_features
+    from stipgraph.extract.run import FeaturesConfig, parse_shard, run_features
 
-    if mode != "geometry":
-        raise InputError(f"--mode {mode} is not available yet; use --mode geometry")
     config = FeaturesConfig(
         dataset=dataset,
         root=root,
@@ -111,6 +119,7 @@ def features(
         split_type=split_type,
         max_objects=max_objects,
         progress=not no_progress,
+        shard=None if shard is None else parse_shard(shard),
     )
     path = run_features(config)
     click.echo(f"wrote {path} and {path.with_suffix('.parquet')}")
@@ -171,6 +180,56 @@ def evaluate(**options: Any) -> None:
     click.echo(format_metrics(result))
     if options.get("json_out"):
         click.echo(f"metrics written to {options['json_out']}")
+
+
+@main.command("check-cache")
+@click.argument("cache", type=click.Path(path_type=Path))
+@guarded
+def check_cache_command(cache: Path) -> None:
+    """Verify every checksum of a cache and its Parquet index against the HDF5 arrays."""
+    from stipgraph.graphmodel.check_cache import check_cache
+
+    report = check_cache(cache)
+    for line in report.lines():
+        click.echo(line, err=not report.ok)
+    if not report.ok:
+        sys.exit(2)
+
+
+@main.command("merge-cache")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Merged cache to write.")
+@click.argument("shards", nargs=-1, required=True, type=click.Path(path_type=Path))
+@guarded
+def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
+    """Join the caches of `features --shard i/n` runs into one cache."""
+    from stipgraph.extract.merge import merge_caches
+
+    path = merge_caches(list(shards), out)
+    click.echo(f"merged {len(shards)} shards into {path}")
+
+
+@main.command()
+@click.option("--format", "dataset_format", type=click.Choice(["jaad", "stip", "pie"]), required=True,
+              help="On-disk format to write.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset root to create.")
+@click.option("--videos", type=click.IntRange(1), default=4, show_default=True)
+@click.option("--frames", type=click.IntRange(10), default=None, help="Frames per video [default: per format].")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--no-video", is_flag=True, help="Write annotations only, no video files.")
+@click.option("--overwrite", is_flag=True, help="Replace an earlier synthetic dataset at --out.")
+@guarded
+def synth(dataset_format: str, out: Path, videos: int, frames: int | None, seed: int, no_video: bool,
+          overwrite: bool) -> None:
+    """Write a synthetic road-scene dataset (real videos, real annotation formats).
+
+    Pedestrians cross only by a rule of the scene (see stipgraph.datasets.synth_scene), so
+    a model can learn it. The same seed gives the same dataset.
+    """
+    from stipgraph.datasets.synth import generate
+
+    root = generate(dataset_format, out, videos=videos, seed=seed, frames=frames,
+                    write_videos=not no_video, overwrite=overwrite)
+    click.echo(f"wrote a synthetic {dataset_format} dataset to {root}")
 
 
 @main.command()
