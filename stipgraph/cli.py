@@ -93,6 +93,32 @@ def main(debug: bool) -> None:
 @click.option("--shard", default=None, metavar="I/N",
               help="Extract only the I-th of N deterministic shares of the videos (join with merge-cache).")
 @click.option("--no-progress", is_flag=True, help="Hide the per-video progress bar.")
+@click.option("--encoder", default=None, metavar="imagenet|random|FILE",
+              help="[visual] Frozen ResNet-18 weights: imagenet (torchvision IMAGENET1K_V1, never downloaded: "
+                   "from --weights or the torch hub cache), random (fixed seeds; tests only), or a checkpoint "
+                   "written by stipgraph pretrain.  [default: imagenet]")
+@click.option("--weights", type=click.Path(path_type=Path), default=None, metavar="FILE",
+              help="[visual] The ImageNet weights file resnet18-f37072fd.pth [default: "
+                   "$TORCH_HOME/hub/checkpoints/resnet18-f37072fd.pth].")
+@click.option("--segmenter", type=click.Choice(["gt", "maskrcnn", "stip"]), default=None,
+              help="[visual] Objects of interest: gt (annotated boxes as masks), maskrcnn (COCO Mask R-CNN, "
+                   "see --segmenter-weights) or stip (STIP's instance mask files).  [default: gt]")
+@click.option("--segmenter-weights", type=click.Path(path_type=Path), default=None, metavar="FILE",
+              help="[visual] Mask R-CNN weights maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth [default: the torch hub "
+                   "cache].")
+@click.option("--input-size", type=click.IntRange(32, 1024), default=None,
+              help="[visual] Side of the square encoder input in pixels.  [default: 224]")
+@click.option("--batch-size", type=click.IntRange(1), default=None,
+              help="[visual] Images per encoder forward pass (memory vs speed; part of the configuration, "
+                   "since it can change the last bits of the features).  [default: 32]")
+@click.option("--pedestrian-margin", type=click.FloatRange(0), default=None,
+              help="[visual] Margin around each pedestrian crop, as a fraction of the box size.  [default: 0.1]")
+@click.option("--box-descriptors", is_flag=True, default=None,
+              help="[visual] Append geometry mode's box and motion descriptors to the pedestrian feature.")
+@click.option("--three-camera/--front-only", "three_camera", default=None,
+              help="[visual, stip] Three cameras: side-camera pedestrians are cropped from their own video and "
+                   "join the front graph shifted one image width left or right; front only: side-camera "
+                   "tracks are left out and no side video is read.  [default: --three-camera]")
 @guarded
 def features(
     dataset: str,
@@ -103,11 +129,18 @@ def features(
     max_objects: int,
     shard: str | None,
     no_progress: bool,
+    **visual_options: Any,
 ) -> None:
     """Stage one: read a dataset and write the per-frame feature cache.
 
     Every video is processed (splits live in the index). Each finished video is kept on
     disk, so an interrupted run resumes: rerun the same command.
+
+    Visual mode decodes the videos (JAAD: ROOT/JAAD_clips/<video>.mp4; PIE:
+    ROOT/PIE_clips/<set>/<video>.mp4; STIP: ROOT/<seq>/<seq>_<camera>.mkv), crops each
+    annotated pedestrian and each union-box object mask and encodes them with frozen
+    ResNet-18s; options marked [visual] apply to it alone. Options that change the features
+    are part of the cache's configuration, so resuming with other ones is refused.
     """
     from stipgraph.extract.run import FeaturesConfig, parse_shard, run_features
 
@@ -120,6 +153,7 @@ def features(
         max_objects=max_objects,
         progress=not no_progress,
         shard=None if shard is None else parse_shard(shard),
+        **{name: value for name, value in visual_options.items() if value is not None},
     )
     path = run_features(config)
     click.echo(f"wrote {path} and {path.with_suffix('.parquet')}")

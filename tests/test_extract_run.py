@@ -224,7 +224,7 @@ def test_max_objects_caps_the_objects_of_every_box(small_jaad_root, tmp_path):
 @pytest.mark.parametrize(
     "options, message",
     [
-        ({"mode": "visual"}, "not available"),
+        ({"mode": "visual", "segmenter": "stip"}, "segmenter 'stip'"),
         ({"mode": "pixels"}, "unknown mode"),
         ({"dataset": "nuscenes"}, "unknown dataset"),
         ({"max_objects": -1}, "max_objects"),

@@ -2,20 +2,37 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
+from stipgraph.datasets.records import Video
 from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
 from stipgraph.extract import cache_writer
 from stipgraph.extract.cache_writer import FeatureMode, output_errors
+from stipgraph.extract.masks import DEFAULT_PEDESTRIAN_MARGIN
 
 MODES = ("geometry", "visual")
+RANDOM_ENCODER_SEEDS = {"appearance": 0, "mask": 1}
+"""Seeds of the two `random` encoders (test and benchmark runs; nothing to download)."""
+MIN_INPUT_SIZE = 32  # ResNet-18 downsamples by 32
+VISUAL_OPTIONS = (
+    "encoder", "weights", "segmenter", "segmenter_weights", "input_size", "batch_size",
+    "pedestrian_margin", "box_descriptors", "three_camera", "camera_views",
+)
+"""`FeaturesConfig` fields that only mode 'visual' reads; geometry mode refuses them set."""
+STIP_OPTIONS = ("three_camera", "camera_views")
+"""Visual options that only the STIP dataset has (its side cameras)."""
 SLOW_VIDEO_ENV = "STIPGRAPH_TEST_SLOW_VIDEO_SECONDS"
 """Test hook: seconds to sleep after each extracted video, to kill an extraction mid-run in tests."""
 
@@ -34,34 +51,165 @@ class FeaturesConfig:
     videos: list[str] | None = None  # restrict to these video ids; None means every video
     progress: bool = True
     shard: tuple[int, int] | None = None  # (i, n), 1 <= i <= n: every n-th sorted video from the i-th
+    # visual mode only (geometry mode refuses them changed from these defaults):
+    encoder: str = "imagenet"  # 'imagenet', 'random' or the path of a `stipgraph pretrain` checkpoint
+    weights: Path | None = None  # imagenet: the ResNet-18 weights file; None: the torch hub cache
+    segmenter: str = "gt"  # 'gt' (annotated boxes), 'maskrcnn' (COCO Mask R-CNN), 'stip' (STIP instance files)
+    segmenter_weights: Path | None = None  # maskrcnn: the weights file; None: the torch hub cache
+    input_size: int = 224  # side of the square encoder input, pixels
+    batch_size: int = 32  # images per encoder forward pass
+    pedestrian_margin: float = DEFAULT_PEDESTRIAN_MARGIN  # crop margin around the box, fraction of its size
+    box_descriptors: bool = False  # append geometry mode's box descriptors to the pedestrian feature
+    three_camera: bool = True  # STIP: side-camera tracks (and maskrcnn objects) join the front graph
+    camera_views: dict[str, str] | None = None  # STIP camera suffix -> front/left/right; None: the manifest's
+
+
+def _check_option_scope(cfg: FeaturesConfig) -> None:
+    """Refuse visual options outside mode 'visual' and STIP options outside STIP."""
+    defaults = {f.name: f.default for f in dataclasses.fields(FeaturesConfig)}
+    changed = [name for name in VISUAL_OPTIONS if getattr(cfg, name) != defaults[name]]
+    if cfg.mode != "visual" and changed:
+        raise InputError(f"option(s) {', '.join(changed)} apply to mode 'visual' only, not {cfg.mode!r}")
+    stip_only = [name for name in STIP_OPTIONS if name in changed]
+    if cfg.dataset != "stip" and stip_only:
+        raise InputError(f"option(s) {', '.join(stip_only)} apply to the stip dataset only, not {cfg.dataset!r}")
 
 
 def feature_mode(cfg: FeaturesConfig) -> FeatureMode:
     """The feature mode a configuration asks for; an unknown or unavailable one is an input error."""
+    if cfg.mode not in MODES:
+        raise InputError(f"unknown mode {cfg.mode!r}; expected one of {list(MODES)}")
+    _check_option_scope(cfg)
     if cfg.mode == "geometry":
         from stipgraph.extract import geometry
 
         return geometry.feature_mode(cfg)
-    if cfg.mode == "visual":
-        raise InputError("mode 'visual' is not available yet; use --mode geometry")
-    raise InputError(f"unknown mode {cfg.mode!r}; expected one of {list(MODES)}")
+    return visual_mode(cfg)
+
+
+def _check_visual_options(cfg: FeaturesConfig) -> None:
+    """Refuse visual option values that cannot work, before any weights are loaded."""
+    from stipgraph.extract.segmenters import SEGMENTERS
+
+    if isinstance(cfg.input_size, bool) or not isinstance(cfg.input_size, int) or cfg.input_size < MIN_INPUT_SIZE:
+        raise InputError(f"input_size must be an integer >= {MIN_INPUT_SIZE} pixels, not {cfg.input_size!r}")
+    if isinstance(cfg.batch_size, bool) or not isinstance(cfg.batch_size, int) or cfg.batch_size < 1:
+        raise InputError(f"batch_size must be a positive integer, not {cfg.batch_size!r}")
+    margin = cfg.pedestrian_margin
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (math.isfinite(margin) and margin >= 0):
+        raise InputError(f"pedestrian_margin must be a finite number >= 0, not {margin!r}")
+    if cfg.weights is not None and cfg.encoder != "imagenet":
+        raise InputError(f"weights apply to encoder 'imagenet' only, not {str(cfg.encoder)!r}", cfg.weights)
+    if cfg.segmenter not in SEGMENTERS:
+        raise InputError(f"unknown segmenter {cfg.segmenter!r}; expected one of {list(SEGMENTERS)}")
+    if cfg.segmenter_weights is not None and cfg.segmenter != "maskrcnn":
+        raise InputError(f"segmenter_weights apply to segmenter 'maskrcnn' only, not {cfg.segmenter!r}",
+                         cfg.segmenter_weights)
+    if cfg.segmenter == "stip" and cfg.dataset != "stip":
+        raise InputError(f"segmenter 'stip' reads STIP instance files; dataset {cfg.dataset!r} has none "
+                         "(use gt or maskrcnn)")
+
+
+def stip_cameras(cfg: FeaturesConfig) -> dict[str, str]:
+    """STIP camera suffix -> view the extraction reads: every camera of `camera_views` (default:
+    the manifest's) with `three_camera`, else only the front one."""
+    from stipgraph.datasets.manifest import load_manifest
+
+    cameras = dict(load_manifest("stip")["cameras"] if cfg.camera_views is None else cfg.camera_views)
+    fronts = [camera for camera, view in cameras.items() if view == "front"]
+    if len(fronts) != 1:
+        raise InputError(f"camera_views must name exactly one front camera, got {cameras}")
+    return cameras if cfg.three_camera else {fronts[0]: "front"}
+
+
+def video_path_function(cfg: FeaturesConfig) -> Callable[[Video], Path]:
+    """Video record -> its (front camera's) video file under the dataset root."""
+    root = Path(cfg.root)
+    if cfg.dataset == "jaad":
+        return lambda video: root / "JAAD_clips" / f"{video.video_id}.mp4"
+    if cfg.dataset == "pie":
+        from stipgraph.datasets import pie
+
+        return lambda video: pie.video_path(root, video.video_id)
+    if cfg.dataset == "stip":
+        from stipgraph.datasets import stip
+
+        front = next(camera for camera, view in stip_cameras(cfg).items() if view == "front")
+        return lambda video: stip.video_path(root, video.video_id, front)
+    raise InputError(f"mode 'visual' does not know where dataset {cfg.dataset!r} keeps its videos")
+
+
+def visual_mode(cfg: FeaturesConfig) -> FeatureMode:
+    """Mode 'visual': the two encoders and the segmenter, loaded once (missing or foreign weights
+    are an InputError naming the file, raised before anything is written)."""
+    from stipgraph.extract import visual
+    from stipgraph.extract.encoders import ROLES, load_encoder
+    from stipgraph.extract.segmenters import load_segmenter
+
+    _check_visual_options(cfg)
+    if cfg.encoder == "imagenet":  # one set of weights serves both roles
+        shared = load_encoder("imagenet", cfg.weights, input_size=cfg.input_size)
+        encoders = {role: shared for role in ROLES}
+    else:
+        encoders = {
+            role: load_encoder(cfg.encoder, role=role, seed=RANDOM_ENCODER_SEEDS[role], input_size=cfg.input_size)
+            for role in ROLES
+        }
+    segmenter = load_segmenter(cfg.segmenter, weights_file=cfg.segmenter_weights, stip_root=cfg.root)
+    side_views = None
+    if cfg.dataset == "stip" and cfg.three_camera:
+        side_segmenter = segmenter if cfg.segmenter == "maskrcnn" else None  # gt covers side tracks; stip: front only
+        side_views = functools.partial(
+            visual.stip_side_views, Path(cfg.root), camera_views=stip_cameras(cfg), segmenter=side_segmenter
+        )
+    return visual.visual_feature_mode(
+        video_path_function(cfg),
+        segmenter,
+        encoders["appearance"],
+        encoders["mask"],
+        max_objects=cfg.max_objects,
+        batch_size=cfg.batch_size,
+        pedestrian_margin=float(cfg.pedestrian_margin),
+        box_descriptors=bool(cfg.box_descriptors),
+        side_views=side_views,
+    )
+
+
+def reader_options(cfg: FeaturesConfig) -> dict[str, Any]:
+    """Keyword arguments of `reader.read_video` beyond (root, video id): STIP's cameras in visual mode."""
+    if cfg.mode == "visual" and cfg.dataset == "stip":
+        return {"camera_views": stip_cameras(cfg)}
+    return {}
+
+
+def _visual_config(cfg: FeaturesConfig, mode: FeatureMode) -> dict[str, Any]:
+    """What visual mode adds to `config_json` beyond the encoder identity: weights (with their
+    SHA-256, not their path), preprocessing, batching, box descriptors and the STIP cameras."""
+    return {
+        "batch_size": int(cfg.batch_size),
+        "box_descriptors": bool(cfg.box_descriptors),
+        "cameras": stip_cameras(cfg) if cfg.dataset == "stip" else None,
+        "preprocessing": mode.preprocessing,
+        "weights": mode.weights,
+    }
 
 
 def config_json(cfg: FeaturesConfig, mode: FeatureMode) -> str:
     """The configuration as stored in the cache: everything that changes the content (not the shard)."""
     videos = None if cfg.videos is None else sorted(set(cfg.videos))
-    return cache_writer.canonical_json(
-        {
-            "dataset": cfg.dataset,
-            "encoder": mode.encoder,
-            "max_objects": int(cfg.max_objects),
-            "mode": cfg.mode,
-            "root": str(Path(cfg.root).resolve()),
-            "schema_version": cache_writer.SCHEMA_VERSION,
-            "split_type": cfg.split_type,
-            "videos": videos,
-        }
-    )
+    content: dict[str, Any] = {
+        "dataset": cfg.dataset,
+        "encoder": mode.encoder,
+        "max_objects": int(cfg.max_objects),
+        "mode": cfg.mode,
+        "root": str(Path(cfg.root).resolve()),
+        "schema_version": cache_writer.SCHEMA_VERSION,
+        "split_type": cfg.split_type,
+        "videos": videos,
+    }
+    if cfg.mode == "visual":
+        content["visual"] = _visual_config(cfg, mode)
+    return cache_writer.canonical_json(content)
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -122,6 +270,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
     shard = None if cfg.shard is None else check_shard(cfg.shard)
     reader = get_reader(cfg.dataset)
     mode = feature_mode(cfg)
+    options = reader_options(cfg)
     selection = _select_videos(cfg, reader.list_videos(cfg.root))
     if not selection:
         raise InputError("no videos to extract", cfg.root)
@@ -148,7 +297,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
             part = cache_writer.part_path(folder, video_id)
             if part.exists():
                 continue
-            video = reader.read_video(cfg.root, video_id)
+            video = reader.read_video(cfg.root, video_id, **options)
             features = mode.extract_video(video)
             with output_errors(part):
                 cache_writer.write_video_part(folder, video, features, mode, digest)
