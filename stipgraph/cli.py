@@ -216,6 +216,40 @@ def evaluate(**options: Any) -> None:
         click.echo(f"metrics written to {options['json_out']}")
 
 
+@main.command()
+@click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), required=True)
+@click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root with videos.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (writes encoders.pt).")
+@click.option("--epochs", type=click.IntRange(1), default=1, show_default=True)
+@click.option("--obs", "obs_frames", type=click.IntRange(1), default=8, show_default=True, help="Observed boxes T.")
+@click.option("--horizon", "horizon_frames", type=click.IntRange(1), default=8, show_default=True,
+              help="Future boxes K.")
+@click.option("--stride", "stride_frames", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--frame-step", type=click.IntRange(1), default=1, show_default=True, help="Keep every n-th box.")
+@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
+@click.option("--lr", type=float, default=1e-4, show_default=True)
+@click.option("--input-size", type=click.IntRange(32), default=112, show_default=True)
+@click.option("--init", type=click.Choice(["imagenet", "random"]), default="imagenet", show_default=True,
+              help="Encoder initialisation (ImageNet weights from the torch cache or --weights).")
+@click.option("--weights", type=click.Path(path_type=Path), default=None, help="ImageNet ResNet-18 weights file.")
+@click.option("--segmenter", type=click.Choice(["gt", "maskrcnn", "stip"]), default="gt", show_default=True)
+@click.option("--segmenter-weights", type=click.Path(path_type=Path), default=None)
+@click.option("--max-windows", type=click.IntRange(1), default=None, help="Windows per split and epoch.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--threads", "num_threads", type=click.IntRange(1), default=None, help="Torch CPU threads.")
+@click.option("--no-progress", is_flag=True)
+@guarded
+def pretrain(no_progress: bool, **options: Any) -> None:
+    """Train the paper's concat model end to end on frames and save its two encoders.
+
+    Then extract features with them: `features --mode visual --encoder RUN/encoders.pt`.
+    """
+    from stipgraph.extract.pretrain import PretrainConfig, run_pretrain
+
+    path = run_pretrain(PretrainConfig(progress=not no_progress, **options))
+    click.echo(f"wrote {path}")
+
+
 @main.command("check-cache")
 @click.argument("cache", type=click.Path(path_type=Path))
 @guarded

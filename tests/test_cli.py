@@ -50,7 +50,10 @@ def assert_clean_failure(result, *needles: str) -> None:
         assert needle in lines[0], lines[0]
 
 
-@pytest.mark.parametrize("command", [[], ["features"], ["train"], ["eval"], ["demo"]])
+@pytest.mark.parametrize(
+    "command",
+    [[], ["features"], ["train"], ["eval"], ["demo"], ["synth"], ["pretrain"], ["check-cache"], ["merge-cache"]],
+)
 def test_every_command_has_help(command):
     result = invoke(*command, "--help")
     assert result.exit_code == 0
