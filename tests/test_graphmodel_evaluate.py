@@ -1,0 +1,99 @@
+"""Evaluation of a tiny trained run: DESIGN.md keys, horizons, JSON output, refusals."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from stipgraph.errors import InputError
+from stipgraph.graphmodel import evaluate, train
+from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+
+DESIGN_KEYS = {"protocol", "split", "horizon", "samples", "accuracy_mean", "accuracy_last", "auc", "auc_benchmark",
+               "f1", "precision", "recall", "ece", "onset"}
+ONSET_KEYS = DESIGN_KEYS - {"protocol", "split", "horizon", "onset"}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny_cache, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    train.run(TrainConfig(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, epochs=1, batch_size=32,
+                          hidden_size=16, edge_dim=8, num_threads=1, progress=False))
+    return out
+
+
+def test_val_metrics_have_design_keys_and_json(run_dir, tiny_cache, tmp_path):
+    json_out = tmp_path / "deep" / "val.json"
+    result = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, json_out=json_out))
+    assert DESIGN_KEYS <= set(result)
+    assert ONSET_KEYS <= set(result["onset"])
+    assert (result["protocol"], result["split"], result["horizon"]) == ("paper", "val", 6)
+    assert result["samples"] > 0
+    assert len(result["accuracy_per_frame"]) == 6
+    assert result["accuracy_last"] == result["accuracy_per_frame"][-1]
+    assert json.loads(json_out.read_text()) == result
+    again = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir / "model.pt"))
+    assert again == {**result}
+
+
+def test_shorter_horizon_and_benchmark(run_dir, tiny_cache):
+    result = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, horizon_frames=3))
+    assert result["horizon"] == 3 and len(result["accuracy_per_frame"]) == 3
+    bench = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, protocol="benchmark", subset="all"))
+    assert bench["protocol"] == "benchmark" and bench["accuracy_mean"] == bench["accuracy_last"]
+    assert DESIGN_KEYS - {"onset"} <= set(bench)
+
+
+def test_refuses_a_longer_horizon(run_dir, tiny_cache):
+    with pytest.raises(InputError, match="horizon 7 frames"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, horizon_frames=7))
+
+
+def test_refuses_unknown_or_empty_split(run_dir, tiny_cache):
+    with pytest.raises(InputError, match="unknown split"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, split="dev"))
+    with pytest.raises(InputError, match="no paper windows"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, split="test"))
+
+
+def _retarget(run_dir, tmp_path, key, value, files=("config.json", "model.pt")):
+    """A copy of the run whose recorded training cache differs in `key`."""
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    if "config.json" in files:
+        config = json.loads((copy / "config.json").read_text())
+        config["cache"][key] = value
+        (copy / "config.json").write_text(json.dumps(config))
+    if "model.pt" in files:
+        state = torch.load(copy / "model.pt", weights_only=True)
+        state["config"]["cache"][key] = value
+        torch.save(state, copy / "model.pt")
+    return copy
+
+
+@pytest.mark.parametrize("key, value", [("config_hash", "0123456789abcdef"), ("dataset", "pie"),
+                                        ("pedestrian_dim", 3), ("object_dim", 99)])
+def test_refuses_a_mismatched_cache(run_dir, tiny_cache, tmp_path, key, value):
+    copy = _retarget(run_dir, tmp_path, key, value)
+    with pytest.raises(InputError, match=f"cache {key}") as error:
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
+    assert "config.json" in str(error.value) and "model.pt" in str(error.value)
+
+
+def test_refuses_disagreeing_run_files(run_dir, tiny_cache, tmp_path):
+    copy = _retarget(run_dir, tmp_path, "config_hash", "0123456789abcdef", files=("config.json",))
+    with pytest.raises(InputError, match="disagree"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
+
+
+def test_refuses_a_missing_or_broken_run(tiny_cache, tmp_path, run_dir):
+    with pytest.raises(InputError, match="config.json"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=tmp_path))
+    copy = tmp_path / "broken"
+    shutil.copytree(run_dir, copy)
+    (copy / "model.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="model.pt"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))

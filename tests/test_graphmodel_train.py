@@ -1,0 +1,101 @@
+"""Training on the tiny real cache: run directory contents, checkpoint loading, determinism, refusals."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from stipgraph.errors import InputError
+from stipgraph.graphmodel import train
+from stipgraph.graphmodel.cache_reader import open_cache
+from stipgraph.graphmodel.config import TrainConfig
+from stipgraph.graphmodel.evaluate import load_model, split_windows
+from stipgraph.graphmodel.samples import SampleSet
+
+
+def small_config(tiny_cache, out, **kwargs):
+    base = dict(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, stride_frames=10, epochs=2,
+                batch_size=32, hidden_size=16, edge_dim=8, num_threads=1, progress=False)
+    base.update(kwargs)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_cache, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    return out, train.run(small_config(tiny_cache, out))
+
+
+def test_writes_run_directory(trained, tiny_cache):
+    out, summary = trained
+    assert {"model.pt", "config.json", "metrics.csv"} <= {p.name for p in out.iterdir()}
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    with open(out / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert sum(int(r["best"]) for r in rows) >= 1
+    assert all(float(r["train_loss"]) > 0 for r in rows)
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["obs_frames"] == 10 and config["train"]["protocol"] == "paper"
+    assert config["model"]["horizon_frames"] == 6
+    with open_cache(tiny_cache) as cache:
+        assert config["cache"]["config_hash"] == cache.attrs["config_hash"]
+        assert config["cache"]["pedestrian_dim"] == cache.pedestrian_dim
+        assert config["max_objects"] >= cache.attrs["config_json"]["max_objects"]
+    assert summary["best_epoch"] in (1, 2)
+    assert summary["val"]["samples"] == summary["val_windows"] > 0
+
+
+def test_checkpoint_loads_with_weights_only(trained, tiny_cache):
+    out, summary = trained
+    state = torch.load(out / "model.pt", weights_only=True)
+    assert set(state) == {"state_dict", "config", "epoch"}
+    assert state["epoch"] == summary["best_epoch"]
+    assert state["config"] == json.loads((out / "config.json").read_text())
+    model = load_model(state)
+    assert "pedestrian_mean" in state["state_dict"]
+    # standardisation buffers hold train-split statistics
+    with open_cache(tiny_cache) as cache:
+        windows = split_windows(cache, "train", "paper", 10, 6, "beh", 10)
+        stats = SampleSet(cache, windows, "paper").feature_stats()
+    torch.testing.assert_close(model.pedestrian_mean, torch.as_tensor(stats["pedestrian"][0]))
+
+
+def test_same_seed_same_metrics(tiny_cache, tmp_path):
+    first = train.run(small_config(tiny_cache, tmp_path / "a", epochs=1))
+    second = train.run(small_config(tiny_cache, tmp_path / "b", epochs=1))
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+    assert drop(first["history"]) == drop(second["history"])
+    a = torch.load(tmp_path / "a" / "model.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "b" / "model.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    other = train.run(small_config(tiny_cache, tmp_path / "c", epochs=1, seed=1))
+    assert drop(other["history"]) != drop(first["history"])
+
+
+def test_benchmark_protocol_trains(tiny_cache, tmp_path):
+    summary = train.run(small_config(tiny_cache, tmp_path, protocol="benchmark", obs_frames=None, subset="all",
+                                     epochs=1))
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["train"]["obs_frames"] == 16 and config["model"]["horizon_frames"] == 1
+    assert summary["val"]["accuracy_mean"] == summary["val"]["accuracy_last"]
+
+
+def test_no_train_windows_is_an_input_error(tiny_cache, tmp_path):
+    with pytest.raises(InputError, match="no paper windows.*'train'"):
+        train.run(small_config(tiny_cache, tmp_path, obs_frames=100000))
+
+
+def test_empty_val_is_an_input_error(tiny_cache, tmp_path, monkeypatch):
+    real = train.split_windows
+    monkeypatch.setattr(train, "split_windows", lambda cache, split, *a: [] if split == "val" else real(cache, split, *a))
+    with pytest.raises(InputError, match="'val'"):
+        train.run(small_config(tiny_cache, tmp_path))
+
+
+def test_bad_option_is_an_input_error(tiny_cache, tmp_path):
+    with pytest.raises(InputError, match="protocol"):
+        train.run(small_config(tiny_cache, tmp_path, protocol="nope"))
