@@ -11,7 +11,7 @@ DEMO_ARCHIVE = "jaad_demo.tar.gz"
 
 
 def unpack_demo_dataset(out: Path) -> Path:
-    """Unpack the bundled JAAD subset (53 videos of the default train/val split) under `out`."""
+    """Unpack the bundled JAAD subset (115 videos of the default train/val split) under `out`."""
     root = Path(out) / "jaad_demo"
     if (root / "split_ids" / "default" / "train.txt").exists():
         return root
@@ -40,5 +40,5 @@ def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, 
         options["epochs"] = epochs
     train.run(TrainConfig(**options))
     metrics = evaluate.run(EvalConfig(cache=cache, checkpoint=run_dir, split="val", json_out=out / "val_paper_h30.json"))
-    results.append(("paper protocol, observe 30 frames, predict 30 (val split of the bundled subset)", metrics))
+    results.append(("paper protocol, observe 30 frames, predict 30 (the 29 default-split val videos)", metrics))
     return results
