@@ -307,7 +307,7 @@ def test_another_dataset_gets_its_context_from_its_manifest(monkeypatch):
 def test_dataset_without_a_context_spec_is_refused(monkeypatch):
     monkeypatch.setattr(geometry, "load_manifest", lambda name: {})
     with pytest.raises(InputError, match="no context specification"):
-        context_spec("stip")
+        context_spec("another_dataset")
 
 
 def test_empty_video_and_empty_track():

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import numbers
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -29,6 +33,10 @@ CENTRE_VELOCITY_CLIP = 2.0  # image sizes per second
 SCALE_VELOCITY_CLIP = 4.0  # log box height per second
 GAP_CLIP_FRAMES = 30
 MIN_BOX_SIDE_PX = 1.0  # floor of box sides inside logarithms
+OBD_SPEED_SCALE_KMH = 50.0  # PIE context scales: km/h, km/h per second, degrees per second
+OBD_ACCELERATION_SCALE = 10.0
+HEADING_RATE_SCALE = 30.0
+EGO_CONTEXT_CLIP = 3.0  # scaled ego-motion rates are clipped to +-3
 
 _MOTION = ("cx", "cy", "log_h")
 PEDESTRIAN_FIELDS = (
@@ -59,7 +67,8 @@ class ContextSpec:
 
     Categorical codes index a vocabulary (one-hot; -1 means unknown, all zeros); scalars are
     divided by their scale; `person_count_scale` divides the number of annotated person boxes
-    in the frame.
+    in the frame. `derive`, if set, computes per-frame arrays from the whole video that are
+    looked up before `Video.context` (so it can replace a reader's array by a causal version).
     """
 
     binary: tuple[str, ...] = ()
@@ -68,6 +77,7 @@ class ContextSpec:
     scene_categorical: tuple[tuple[str, tuple[str, ...]], ...] = ()
     person_count_scale: float = 10.0
     known_flags: tuple[str, ...] = ()
+    derive: Callable[[Video], dict[str, np.ndarray]] | None = None  # extra (or replaced) per-frame values
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -93,6 +103,46 @@ def jaad_context_spec() -> ContextSpec:
     )
 
 
+def pie_context_spec() -> ContextSpec:
+    """PIE: traffic flags and light, causal ego action and ego motion, person count, known flags.
+
+    Traffic (what pedestrian and driver respond to), from the reader's summary of the objects
+    annotated at that frame: `ped_crossing`, `ped_sign`, `stop_sign`, one-hot `traffic_light`
+    (n/a, red, green, yellow). Ego vehicle (its yielding or turning), from OBD: `obd_speed`
+    (km/h / 50) and, from `ego_motion_context` over a trailing window, `obd_acceleration`
+    (km/h per s / 10), `heading_rate` (degrees per s / 30) and one-hot `vehicle_action`
+    re-derived causally (the reader's own looks half a second ahead, so it is not used). Left
+    out: latitude, longitude, absolute heading and yaw (they name the place, not the
+    situation), GPS speed (a copy of OBD speed), accX/Y/Z, gyroX/Y/Z, pitch and roll (units not
+    documented; speed and heading changes carry the ego motion in known units).
+    """
+    vocabularies = load_manifest("pie")["vocabularies"]
+    return ContextSpec(
+        binary=("ped_crossing", "ped_sign", "stop_sign"),
+        categorical=tuple((name, tuple(vocabularies[name])) for name in ("traffic_light", "vehicle_action")),
+        scalar=(
+            ("obd_speed", OBD_SPEED_SCALE_KMH),
+            ("obd_acceleration", OBD_ACCELERATION_SCALE),
+            ("heading_rate", HEADING_RATE_SCALE),
+        ),
+        known_flags=("traffic_known", "vehicle_known"),
+        derive=ego_motion_context,
+    )
+
+
+def stip_context_spec() -> ContextSpec:
+    """STIP: only the number of annotated persons in the frame (every camera).
+
+    The reader's two per-frame arrays describe the annotation process, not the scene, so
+    neither is used: `annotated` marks the hand-annotated 2 fps key frames (labels of the
+    other frames are copied from them, so it tracks how labels were made), and `segment` is the
+    ordinal of the segment of interest the frame lies in (an arbitrary number; the segments are
+    the stretches the annotators chose, so nearly every target frame lies in one). STIP has no
+    traffic or ego-vehicle annotation.
+    """
+    return ContextSpec()
+
+
 def manifest_context_spec(dataset: str) -> ContextSpec:
     """A spec from the `context` block of `data_manifest/<dataset>.json`.
 
@@ -100,10 +150,7 @@ def manifest_context_spec(dataset: str) -> ContextSpec:
     name in `vocabularies`), `scalar` (name -> scale), optional `person_count_scale` and
     `known_flags`: enough for a new dataset to add float context such as OBD speed without code.
     """
-    try:
-        manifest = load_manifest(dataset)
-    except FileNotFoundError:
-        manifest = {}
+    manifest = _manifest(dataset)
     block = manifest.get("context")
     if block is None:
         raise InputError(
@@ -123,14 +170,74 @@ def manifest_context_spec(dataset: str) -> ContextSpec:
     )
 
 
-CONTEXT_SPECS = {"jaad": jaad_context_spec}
-"""Datasets whose context spec is written out in code; others come from their manifest."""
+def _manifest(dataset: str) -> dict:
+    try:
+        return load_manifest(dataset)
+    except FileNotFoundError:
+        return {}
+
+
+CONTEXT_SPECS: dict[str, Callable[[], ContextSpec]] = {
+    "jaad": jaad_context_spec,
+    "pie": pie_context_spec,
+    "stip": stip_context_spec,
+}
+"""Datasets whose context spec is written out in code (used unless their manifest has a `context` block)."""
 
 
 def context_spec(dataset: str) -> ContextSpec:
-    """The context spec of one dataset."""
+    """The context spec of one dataset: its manifest's `context` block, else `CONTEXT_SPECS`."""
     builder = CONTEXT_SPECS.get(dataset)
-    return builder() if builder is not None else manifest_context_spec(dataset)
+    if builder is not None and "context" not in _manifest(dataset):
+        return builder()
+    return manifest_context_spec(dataset)
+
+
+def _trailing_change(
+    values: np.ndarray, known: np.ndarray, lag: int, fps: float, wrap: float | None = None
+) -> np.ndarray:
+    """Per-second change of `values` (n,) since `lag` frames earlier (the first frame while none
+    is that old); 0 where either end is unknown. With `wrap`, differences are taken modulo it
+    into [-wrap/2, wrap/2) (angles)."""
+    index = np.arange(len(values))
+    earlier = np.maximum(index - lag, 0)
+    change = values - values[earlier]
+    if wrap is not None:
+        change = (change + wrap / 2) % wrap - wrap / 2
+    elapsed = (index - earlier) / fps
+    valid = (elapsed > 0) & (known > 0) & (known[earlier] > 0)
+    return np.divide(change, elapsed, out=np.zeros(len(values)), where=valid)
+
+
+def ego_motion_context(video: Video) -> dict[str, np.ndarray]:
+    """Causal ego-motion arrays of a PIE video from OBD speed (km/h) and heading (degrees).
+
+    Over the trailing window of the PIE manifest's `vehicle_action_thresholds` (twice
+    `window_s`, the span of the reader's centred window): `obd_acceleration` (km/h per s) and
+    `heading_rate` (degrees per s), each clipped to 3 times its scale; `vehicle_action` with the
+    reader's thresholds applied to them (stopped below `stopped_kmh`; accelerating or
+    decelerating beyond `change_kmh_per_s`; else moving_slow / moving_fast around `slow_kmh`),
+    -1 (unknown) where OBD has no record.
+    """
+    manifest = load_manifest("pie")
+    thresholds = manifest["vehicle_action_thresholds"]
+    words = manifest["vocabularies"]["vehicle_action"]
+    speed = _frame_values(video, "obd_speed").astype(np.float64)
+    heading = _frame_values(video, "heading_angle").astype(np.float64)
+    known = _frame_values(video, "vehicle_known").astype(np.int64)
+    lag = 2 * max(1, int(round(thresholds["window_s"] * video.fps)))
+    acceleration = _trailing_change(speed, known, lag, video.fps)
+    heading_rate = _trailing_change(heading, known, lag, video.fps, wrap=360.0)
+    action = np.where(speed < thresholds["slow_kmh"], words.index("moving_slow"), words.index("moving_fast"))
+    action = np.where(acceleration > thresholds["change_kmh_per_s"], words.index("accelerating"), action)
+    action = np.where(acceleration < -thresholds["change_kmh_per_s"], words.index("decelerating"), action)
+    action = np.where(speed < thresholds["stopped_kmh"], words.index("stopped"), action)
+    clip = EGO_CONTEXT_CLIP
+    return {
+        "obd_acceleration": np.clip(acceleration, -clip * OBD_ACCELERATION_SCALE, clip * OBD_ACCELERATION_SCALE),
+        "heading_rate": np.clip(heading_rate, -clip * HEADING_RATE_SCALE, clip * HEADING_RATE_SCALE),
+        "vehicle_action": np.where(known > 0, action, -1),
+    }
 
 
 def backward_velocity(frames: np.ndarray, values: np.ndarray, lag_frames: int, fps: float) -> np.ndarray:
@@ -200,14 +307,30 @@ def _object_class(track: Track, video: Video) -> int:
     return OBJECT_CLASSES.index(track.kind)
 
 
+def canvas_x_offset(track: Track, video: Video) -> float:
+    """Pixels added to a track's x to put it on the joint canvas: its `x_offset` attribute
+    (STIP side cameras: minus or plus one image width), 0 when it has none."""
+    offset = track.attributes.get("x_offset", 0) if track.attributes else 0
+    if isinstance(offset, bool) or not isinstance(offset, numbers.Real) or not math.isfinite(offset):
+        record = f"{video.video_id} track {track.track_id}"
+        raise InputError(f"x_offset {offset!r} is not a finite number of pixels", record=record)
+    return float(offset)
+
+
+def canvas_boxes(boxes: np.ndarray, x_offset: float) -> np.ndarray:
+    """Boxes `(L, 4)` of one camera as float64 pixels on the joint canvas: x shifted by `x_offset`."""
+    return np.asarray(boxes, dtype=np.float64).reshape(-1, 4) + np.array([x_offset, 0.0, x_offset, 0.0])
+
+
 def build_node_table(video: Video) -> NodeTable:
-    """All person boxes (class 0, whatever their kind) and non-person object boxes of a video."""
+    """All person boxes (class 0, whatever their kind) and non-person object boxes of a video,
+    on the joint canvas (side-camera boxes shifted by their track's `x_offset`)."""
     sources = [(track, 0) for track in video.tracks] + [(obj, _object_class(obj, video)) for obj in video.objects]
     if not sources:
         empty = np.zeros(0, dtype=np.int64)
         return NodeTable(empty, np.zeros((0, 4)), np.zeros((0, 3)), empty, np.zeros(0, dtype=np.int16))
     frames = np.concatenate([np.asarray(t.frames, dtype=np.int64) for t, _ in sources])
-    boxes = np.concatenate([np.asarray(t.boxes, dtype=np.float64).reshape(-1, 4) for t, _ in sources])
+    boxes = np.concatenate([canvas_boxes(t.boxes, canvas_x_offset(t, video)) for t, _ in sources])
     motion = np.concatenate(
         [
             box_motion(t.frames, t.boxes, LONG_LAG_FRAMES, video.fps, video.width, video.height).reshape(-1, 3)
@@ -265,13 +388,18 @@ def union_mask(ped_boxes: np.ndarray, obj_boxes: np.ndarray, grid: int = MASK_GR
 
 
 def extract_track(video: Video, track_index: int, table: NodeTable, max_objects: int) -> dict[str, Any]:
-    """Arrays of one person track as docs/cache.md lays them out (labels included as targets)."""
+    """Arrays of one person track as docs/cache.md lays them out (labels included as targets).
+
+    `boxes` and the pedestrian node are in the track's own camera image; object selection,
+    object features and spatial vectors use the joint canvas (`table`, `canvas_boxes`).
+    """
     track = video.tracks[track_index]
     frames = np.asarray(track.frames, dtype=np.int32)  # (L,)
     boxes = np.asarray(track.boxes, dtype=np.float32).reshape(-1, 4)  # (L, 4)
     pedestrian = pedestrian_features(frames, boxes, track.occlusion, video.width, video.height, video.fps)
-    box_index, row = select_objects(table, track_index, frames, boxes, max_objects)  # (M,), (M,)
-    ped_boxes = boxes.astype(np.float64)[box_index]  # (M, 4)
+    on_canvas = canvas_boxes(boxes, canvas_x_offset(track, video))  # (L, 4) float64
+    box_index, row = select_objects(table, track_index, frames, on_canvas, max_objects)  # (M,), (M,)
+    ped_boxes = on_canvas[box_index]  # (M, 4)
     obj_boxes = table.boxes[row]  # (M, 4)
     scale = np.array([video.width, video.height, video.width, video.height], dtype=np.float64)
     ped_motion = box_motion(frames, boxes, LONG_LAG_FRAMES, video.fps, video.width, video.height)[box_index]
@@ -312,6 +440,8 @@ def _onehot(codes: np.ndarray, vocabulary: tuple[str, ...], name: str, video: Vi
 
 def context_features(video: Video, spec: ContextSpec) -> np.ndarray:
     """Context node features (n_frames, Dc) of every video frame; see `ContextSpec.fields`."""
+    if spec.derive is not None:
+        video = dataclasses.replace(video, context={**video.context, **spec.derive(video)})
     n_frames = video.n_frames
     columns = [_frame_values(video, name).astype(np.float64)[:, None] for name in spec.binary]
     columns += [_onehot(_frame_values(video, name), vocabulary, name, video) for name, vocabulary in spec.categorical]
