@@ -301,6 +301,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
             features = mode.extract_video(video)
             with output_errors(part):
                 cache_writer.write_video_part(folder, video, features, mode, digest)
+            del video, features  # keep one video in memory, not two, while the next is read
             _test_delay()
         progress.close()
         fps = cache_writer.part_fps(folder, video_ids[0])  # the first video's stands for the dataset's
