@@ -14,7 +14,9 @@ import click
 from stipgraph import __version__
 from stipgraph.errors import InputError
 
-METRIC_ORDER = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
+METRIC_ORDER = (
+    "accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece", "ece_calibrated",
+)
 
 
 def _fail(message: str, debug: bool) -> None:
@@ -38,7 +40,7 @@ def guarded(command: Callable[..., Any]) -> Callable[..., Any]:
             where = f"{error.filename}: " if getattr(error, "filename", None) else ""
             _fail(f"{where}{error.strerror or error}", debug)
         except KeyboardInterrupt:
-            _fail("interrupted; rerun the same command to resume", debug)
+            _fail("interrupted; rerun the same command (train: with --resume) to continue", debug)
 
     return wrapper
 
@@ -49,6 +51,8 @@ def format_metrics(result: dict[str, Any]) -> str:
     def line(values: dict[str, Any]) -> str:
         parts = []
         for key in METRIC_ORDER:
+            if key not in values:
+                continue
             value = values.get(key)
             parts.append(f"{key} {value:.4f}" if isinstance(value, (int, float)) else f"{key} n/a")
         return "  ".join(parts)
@@ -57,6 +61,8 @@ def format_metrics(result: dict[str, Any]) -> str:
         f"split {result.get('split')}  protocol {result.get('protocol')}"
         f"  horizon {result.get('horizon')}  samples {result.get('samples')}"
     )
+    if isinstance(result.get("temperature"), (int, float)):
+        head += f"  temperature {result['temperature']:.3f} (fitted on val)"
     lines = [head, line(result)]
     onset = result.get("onset")
     if isinstance(onset, dict) and onset.get("samples"):
@@ -163,7 +169,8 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
     options = [
         click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
-        click.option("--model", default="graph", show_default=True, help="Model to train."),
+        click.option("--model", default="graph", show_default=True,
+                     help="graph, concat, gru_boxes, cnn1d, constant_velocity, boosted, or location."),
         click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default="paper", show_default=True),
         click.option("--subset", type=click.Choice(["beh", "all"]), default="beh", show_default=True,
                      help="Benchmark sample set: behaviour tracks, or with bystanders."),
@@ -175,6 +182,19 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
                      help="Window stride in frames (paper protocol)."),
         click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs."),
         click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-3]."),
+        click.option("--patience", type=click.IntRange(0), default=None,
+                     help="Stop after this many epochs without a better val score (0: never) [default: 5]."),
+        click.option("--lr-schedule", type=click.Choice(["cosine", "plateau", "none"]), default=None,
+                     help="cosine: anneal over --epochs; plateau: halve on a 2-epoch val-loss plateau; "
+                          "none: constant [default: cosine]."),
+        click.option("--init", type=click.Path(path_type=Path), default=None,
+                     help="Initialise from a trained run (the paper's recipe: a concat run, then the graph)."),
+        click.option("--resume", is_flag=True, default=None,
+                     help="Continue RUN/last.pt of an interrupted run (same options); starts afresh if none."),
+        click.option("--trapezoid", default=None, metavar="X1,Y1,...,X4,Y4",
+                     help="Location model: the image region the car covers, 4 normalised corners "
+                          "[default: the bottom-centre road region]."),
     ]
     for option in reversed(options):
         command = option(command)
@@ -185,13 +205,52 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @_train_options
 @guarded
 def train(**options: Any) -> None:
-    """Stage two: train on the train split of a cache, select the epoch on val."""
-    from stipgraph.graphmodel import train as training
-    from stipgraph.graphmodel.config import TrainConfig
+    """Stage two: train on the train split of a cache, select the epoch on val.
 
+    `--model location` trains the location-centric variant: will any pedestrian be crossing
+    inside the trapezoid the car covers within the horizon.
+    """
     options = {key: value for key, value in options.items() if value is not None}
-    result = training.run(TrainConfig(**options))
+    if options.get("model") == "location":
+        result = _train_location(options)
+    else:
+        from stipgraph.graphmodel import train as training
+        from stipgraph.graphmodel.config import TrainConfig
+
+        if "trapezoid" in options:
+            raise InputError("--trapezoid applies to --model location only")
+        try:
+            config = TrainConfig(**options).resolved()
+        except ValueError as error:
+            raise InputError(str(error)) from None
+        result = training.run(config)
     click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
+
+
+def _train_location(options: dict[str, Any]) -> dict[str, Any]:
+    from stipgraph.graphmodel.location import parse_trapezoid
+    from stipgraph.graphmodel.location_train import LocationTrainConfig, run_location_train
+
+    for name in ("protocol", "subset"):
+        if click.get_current_context().get_parameter_source(name) != click.core.ParameterSource.DEFAULT:
+            raise InputError(f"--{name} does not apply to --model location (it has its own protocol)")
+    fields = {key: options[key] for key in ("cache", "out", "obs_frames", "horizon_frames", "stride_frames",
+                                            "epochs", "seed") if key in options}
+    if "trapezoid" in options:
+        try:
+            fields["trapezoid"] = parse_trapezoid(options["trapezoid"])
+        except ValueError as error:
+            raise InputError(f"--trapezoid: {error}") from None
+    return run_location_train(LocationTrainConfig(**fields))
+
+
+def _run_protocol(run_dir: Path) -> str | None:
+    """The protocol a run directory was trained for, read from its config.json (None if unreadable)."""
+    path = Path(run_dir) / "config.json"
+    try:
+        return json.loads(path.read_text()).get("protocol")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 @main.command("eval")
@@ -203,6 +262,8 @@ def train(**options: Any) -> None:
 @click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default=None, help="[default: the run's]")
 @click.option("--subset", type=click.Choice(["beh", "all"]), default=None, help="[default: the run's]")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the metrics here.")
+@click.option("--reliability", "reliability_out", type=click.Path(path_type=Path), default=None,
+              help="Write a reliability diagram (before/after temperature scaling fitted on val) as PNG.")
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""
@@ -210,7 +271,13 @@ def evaluate(**options: Any) -> None:
     from stipgraph.graphmodel.config import EvalConfig
 
     options = {key: value for key, value in options.items() if value is not None}
-    result = evaluation.run(EvalConfig(**options))
+    if _run_protocol(options["checkpoint"]) == "location":
+        from stipgraph.graphmodel.location_train import run_location_eval
+
+        result = run_location_eval(cache=options["cache"], run_dir=options["checkpoint"], split=options["split"],
+                                   horizon=options.get("horizon_frames"), json_out=options.get("json_out"))
+    else:
+        result = evaluation.run(EvalConfig(**options))
     click.echo(format_metrics(result))
     if options.get("json_out"):
         click.echo(f"metrics written to {options['json_out']}")

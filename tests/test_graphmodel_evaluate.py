@@ -97,3 +97,65 @@ def test_refuses_a_missing_or_broken_run(tiny_cache, tmp_path, run_dir):
     (copy / "model.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="model.pt"):
         evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
+
+
+def _edit_model_config(run_dir, tmp_path, edit):
+    """A copy of the run whose model config (in config.json and model.pt alike) went through `edit`."""
+    copy = tmp_path / "edited"
+    shutil.copytree(run_dir, copy)
+    config = json.loads((copy / "config.json").read_text())
+    edit(config["model"])
+    (copy / "config.json").write_text(json.dumps(config))
+    state = torch.load(copy / "model.pt", weights_only=True)
+    state["config"] = config
+    torch.save(state, copy / "model.pt")
+    return copy
+
+
+def test_refuses_a_model_config_with_unknown_fields(run_dir, tiny_cache, tmp_path):
+    copy = _edit_model_config(run_dir, tmp_path, lambda model: model.update(pedestrian_lstm=True))
+    with pytest.raises(InputError, match="does not know: pedestrian_lstm") as error:
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
+    assert "model.pt" in str(error.value) and "\n" not in str(error.value)
+
+
+def test_refuses_a_model_config_lacking_required_fields(run_dir, tiny_cache, tmp_path):
+    copy = _edit_model_config(run_dir, tmp_path, lambda model: model.pop("pedestrian_dim"))
+    with pytest.raises(InputError, match="lacks required fields: pedestrian_dim"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
+
+
+def test_refuses_weights_that_do_not_fit_the_model_config(run_dir, tiny_cache, tmp_path):
+    copy = _edit_model_config(run_dir, tmp_path, lambda model: model.update(hidden_size=24))
+    with pytest.raises(InputError, match="weights do not fit") as error:
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
+    assert "model.pt" in str(error.value) and "\n" not in str(error.value)
+
+
+def test_classical_runs_are_trained_and_evaluated_through_the_same_entry_points(tiny_cache, tmp_path):
+    if not evaluate.is_classical("constant_velocity"):
+        pytest.skip("no classical baselines in this version")
+    summary = train.run(TrainConfig(cache=tiny_cache, out=tmp_path, model="constant_velocity", obs_frames=10,
+                                    horizon_frames=6, num_threads=1, progress=False))
+    assert summary["val"]["samples"] > 0 and not (tmp_path / "last.pt").exists()
+    result = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=tmp_path, horizon_frames=3))
+    assert result["horizon"] == 3 and result["epoch"] is None
+    assert result["temperature"] > 0 and result["calibration"]["fitted_on"] == "val"
+    assert (tmp_path / "calibration.json").is_file()
+
+
+def test_report_figures_from_eval_json_and_metrics_csv(run_dir, tiny_cache, tmp_path):
+    from stipgraph.graphmodel import report
+
+    paper = tmp_path / "val.json"
+    bench = tmp_path / "bench.json"
+    evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, json_out=paper))
+    evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, protocol="benchmark", subset="all", json_out=bench))
+    written = report.write_report(tmp_path / "figures", run_dir=run_dir, results=[paper, bench])
+    assert [p.name for p in written] == ["training_curves.png", "horizon_curves.png", "val.reliability.png",
+                                         "bench.reliability.png"]
+    assert all(p.read_bytes().startswith(b"\x89PNG") for p in written)
+    with pytest.raises(InputError, match="no per-frame curves"):
+        report.horizon_curves([report.load_result(bench)], tmp_path / "x.png")
+    with pytest.raises(InputError, match="missing.csv: cannot read"):
+        report.training_curves(tmp_path / "missing.csv", tmp_path / "y.png")

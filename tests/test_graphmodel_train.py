@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 
 import pytest
@@ -47,6 +48,12 @@ def test_writes_run_directory(trained, tiny_cache):
         assert config["max_objects"] >= cache.attrs["config_json"]["max_objects"]
     assert summary["best_epoch"] in (1, 2)
     assert summary["val"]["samples"] == summary["val_windows"] > 0
+    assert float(rows[0]["lr"]) == pytest.approx(1e-3) and float(rows[1]["lr"]) < float(rows[0]["lr"])  # cosine
+    assert config["train"]["patience"] == 5 and config["train"]["lr_schedule"] == "cosine"
+    log = (out / "train.log").read_text()
+    assert "start: seed 0" in log and "done: kept epoch" in log
+    tensorboard = importlib.util.find_spec("tensorboard") is not None
+    assert ("tensorboard is not installed" in log) != tensorboard and (out / "tensorboard").is_dir() == tensorboard
 
 
 def test_checkpoint_loads_with_weights_only(trained, tiny_cache):

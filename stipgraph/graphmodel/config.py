@@ -9,14 +9,24 @@ from typing import Any, TypeVar
 
 from stipgraph.graphmodel.windows import PROTOCOLS, SUBSETS
 
-MODELS = ("graph",)
+NEURAL_MODELS = ("graph", "concat", "gru_boxes", "cnn1d")
+"""Built by `model.build_model`: graph (the paper), concat (no graph, pooled objects), gru_boxes
+(a GRU on the pedestrian features alone), cnn1d (a 1D temporal CNN, K future logits directly)."""
+CLASSICAL_MODELS = ("constant_velocity", "boosted")
+"""Fitted by `baselines.run_classical`: box extrapolation + logistic regression, gradient boosting."""
+MODELS = NEURAL_MODELS + CLASSICAL_MODELS
+GRAPH_TYPES = ("star", "fully_connected")
+FULLY_CONNECTED_EDGES = ("learned", "uniform")
+FEATURE_SETS = ("pedestrian_only", "with_context", "with_object_class")
+TEMPORAL_POOLS = ("mean", "last")
+FUTURE_HEADS = ("gru", "switching")
 SPLITS = ("train", "val", "test")
 ADJACENCY_NORMS = ("none", "row")
 DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16}
 AUX_NAMES = ("action", "look", "nod", "hand_gesture", "reaction")
 """Auxiliary behaviour targets, binarised: walking, looking, nodding, any gesture, any reaction."""
 
-_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out"}
+_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out", "init"}
 
 C = TypeVar("C")
 
@@ -48,22 +58,102 @@ def _from_dict(cls: type[C], data: dict[str, Any]) -> C:
     return cls(**kwargs)
 
 
+def _check_choice(name: str, value: Any, choices: tuple) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, not {value!r}")
+
+
+ARCHITECTURE_FIELDS = (
+    "model", "hidden_size", "edge_dim", "graph_layers", "shared_graph_weights", "adjacency_norm", "graph_type",
+    "fully_connected_edges", "temporal", "temporal_pool", "pedestrian_gru", "context_gru", "features", "dropout",
+    "cnn_layers", "cnn_kernel", "future_head",
+)
+"""Fields `TrainConfig` and `ModelConfig` share; `ModelConfig.from_train` copies them."""
+
+
 @dataclass
 class ModelConfig:
-    """Everything `GraphIntentModel` needs to rebuild itself from a checkpoint."""
+    """Everything `model.build_model` needs to rebuild a network from a checkpoint.
+
+    The switches are the paper's ablations (Table: graph design; Table: features), all of one
+    `GraphIntentModel`: `graph_layers` 0..3, `shared_graph_weights`, `graph_type` (star, or
+    fully connected: every pair of real nodes joined; `fully_connected_edges` learned = the star's
+    edge function sigmoid(ReLU(P[x_i, s_ij]) . ReLU(Q x_j)) applied to every ordered pair of
+    non-pedestrian nodes and symmetrised, s_ij the spatial vector of node j's box against node
+    i's (the context node's box is the whole image); uniform = weight 1 on those pairs; the
+    pedestrian's edges stay the star's either way), `temporal` (False: per-frame MLPs instead of
+    every GRU, pooled over frames by `temporal_pool`, K future logits from one linear layer),
+    `pedestrian_gru` (False: the pedestrian node is its per-frame embedding), `context_gru`
+    (True: an extra GRU over the masked mean of the refined object nodes joins the aggregating
+    GRU's input), `features` (pedestrian_only: no context node, no objects; with_context: the
+    paper's; with_object_class: plus a learned embedding of each object's class id added to its
+    node). `model` picks concat, gru_boxes or cnn1d instead of the graph (see NEURAL_MODELS).
+
+    `future_head` "switching" (horizon-aware, not in the paper) reads the future as a two-state
+    process: with s = sigmoid(the observed head at the last observed frame), the probability of
+    crossing at future frame k is s * P(no stop by k) + (1 - s) * P(a start by k), each step's
+    start and stop hazards read from the prediction GRU's state; "gru" is the paper's head.
+    """
 
     pedestrian_dim: int
     context_dim: int
     object_dim: int
     spatial_dim: int = 8
+    model: str = "graph"
     hidden_size: int = 64  # node states, embeddings and every GRU
     edge_dim: int = 32  # the common space of P[v_a, s] and Q v_o
     graph_layers: int = 2  # paper: 2 (ablation 0..3)
     shared_graph_weights: bool = True  # paper: one W for all layers
     adjacency_norm: str = "row"  # row: D^-1 A (rows sum to 1); none: the paper's A as written
+    graph_type: str = "star"  # star | fully_connected
+    fully_connected_edges: str = "learned"  # learned | uniform (graph_type fully_connected)
+    temporal: bool = True  # False: no GRU anywhere (paper ablation "no temporal")
+    temporal_pool: str = "last"  # mean | last: how temporal=False pools frames for the future
+    pedestrian_gru: bool = True  # False: paper ablation "no ped GRU"
+    context_gru: bool = False  # True: paper ablation "add ctxt GRU" (over aggregated object nodes)
+    features: str = "with_context"  # pedestrian_only | with_context | with_object_class
+    n_object_classes: int = 0  # class vocabulary of the cache (features with_object_class)
     horizon_frames: int = 30  # K, future logits per window
     aux_names: tuple[str, ...] = AUX_NAMES
     dropout: float = 0.1
+    cnn_layers: int = 3  # cnn1d: dilated convolutions (dilation 1, 2, 4, ...)
+    cnn_kernel: int = 3  # cnn1d: kernel size in frames
+    future_head: str = "gru"  # gru: one logit per prediction-GRU step; switching: see below
+
+    def __post_init__(self) -> None:
+        _check_choice("model", self.model, NEURAL_MODELS)
+        _check_choice("graph_type", self.graph_type, GRAPH_TYPES)
+        _check_choice("fully_connected_edges", self.fully_connected_edges, FULLY_CONNECTED_EDGES)
+        _check_choice("features", self.features, FEATURE_SETS)
+        _check_choice("temporal_pool", self.temporal_pool, TEMPORAL_POOLS)
+        _check_choice("adjacency_norm", self.adjacency_norm, ADJACENCY_NORMS)
+        if self.features == "with_object_class" and self.n_object_classes < 1:
+            raise ValueError("features with_object_class needs n_object_classes >= 1 (the cache's class list)")
+        if self.model == "concat" and self.features == "pedestrian_only":
+            raise ValueError("model concat concatenates context and objects; features pedestrian_only leaves none")
+        if self.context_gru and (self.model != "graph" or not self.temporal or self.features == "pedestrian_only"):
+            raise ValueError("context_gru needs model graph, temporal and object nodes (features not pedestrian_only)")
+        _check_choice("future_head", self.future_head, FUTURE_HEADS)
+        if self.future_head == "switching" and (self.model not in ("graph", "concat") or not self.temporal):
+            raise ValueError("future_head switching needs model graph or concat with temporal on")
+        if self.cnn_layers < 1 or self.cnn_kernel < 1:
+            raise ValueError("cnn_layers and cnn_kernel must be positive")
+
+    @classmethod
+    def from_train(cls, cfg: "TrainConfig", identity: dict[str, Any], n_object_classes: int = 0) -> "ModelConfig":
+        """The model of a resolved `TrainConfig`: cache dims from `identity`, ARCHITECTURE_FIELDS from `cfg`.
+
+        For `gru_boxes` the context and object switches do not apply (pedestrian features only).
+        """
+        shared = {name: getattr(cfg, name) for name in ARCHITECTURE_FIELDS}
+        return cls(
+            pedestrian_dim=int(identity["pedestrian_dim"]),
+            context_dim=int(identity["context_dim"]),
+            object_dim=int(identity["object_dim"]),
+            horizon_frames=cfg.horizon_frames,
+            n_object_classes=int(n_object_classes) if cfg.features == "with_object_class" else 0,
+            **shared,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return _to_dict(self)
@@ -71,6 +161,24 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
         return _from_dict(cls, data)
+
+
+def aux_loss_weights(aux_weight: float, aux_weights: dict[str, float] | None,
+                     names: tuple[str, ...] = AUX_NAMES) -> tuple[float, ...]:
+    """Per-name weights of the auxiliary losses, aligned with `names`, summing to `aux_weight`.
+
+    `aux_weights` holds relative weights by name (a missing name counts 1, None means all
+    equal); the total stays `aux_weight`, so that stays the one knob of the auxiliary terms.
+    """
+    relative = dict(aux_weights or {})
+    unknown = sorted(set(relative) - set(names))
+    if unknown:
+        raise ValueError(f"unknown auxiliary names {unknown}; expected some of {list(names)}")
+    values = [float(relative.get(name, 1.0)) for name in names]
+    if any(v < 0 for v in values):
+        raise ValueError("auxiliary weights must be >= 0")
+    total = sum(values)
+    return tuple(0.0 for _ in values) if total == 0 else tuple(aux_weight * v / total for v in values)
 
 
 @dataclass
@@ -94,9 +202,21 @@ class TrainConfig:
     edge_dim: int = 32
     graph_layers: int = 2
     shared_graph_weights: bool = True
-    adjacency_norm: str = "row"  # see ModelConfig
+    adjacency_norm: str = "row"  # see ModelConfig for this and the switches below
+    graph_type: str = "star"
+    fully_connected_edges: str = "learned"
+    temporal: bool = True
+    temporal_pool: str = "last"
+    pedestrian_gru: bool = True
+    context_gru: bool = False
+    features: str = "with_context"
     dropout: float = 0.1
-    aux_weight: float = 0.2  # weight of the auxiliary behaviour losses
+    cnn_layers: int = 3
+    cnn_kernel: int = 3
+    future_head: str = "gru"
+    init: Path | None = None  # a trained (concat) run directory or model.pt: `model.initialise_from`
+    aux_weight: float = 0.2  # total weight of the auxiliary behaviour losses
+    aux_weights: dict[str, float] | None = None  # relative weight per AUX_NAMES name; see aux_loss_weights
     observed_weight: float = 0.5  # weight of the observed-frame crossing loss
     grad_clip: float = 5.0
     device: str = "cpu"
@@ -121,8 +241,13 @@ class TrainConfig:
             raise ValueError(f"adjacency_norm must be one of {ADJACENCY_NORMS}, not {self.adjacency_norm!r}")
         if not 0 <= self.graph_layers <= 8:
             raise ValueError(f"graph_layers must be in 0..8, not {self.graph_layers}")
+        for name, choices in (("graph_type", GRAPH_TYPES), ("fully_connected_edges", FULLY_CONNECTED_EDGES),
+                              ("features", FEATURE_SETS), ("temporal_pool", TEMPORAL_POOLS),
+                              ("future_head", FUTURE_HEADS)):
+            _check_choice(name, getattr(self, name), choices)
+        aux_loss_weights(self.aux_weight, self.aux_weights)
         return dataclasses.replace(self, obs_frames=obs, horizon_frames=horizon, cache=Path(self.cache),
-                                   out=Path(self.out))
+                                   out=Path(self.out), init=None if self.init is None else Path(self.init))
 
     def to_dict(self) -> dict[str, Any]:
         return _to_dict(self)

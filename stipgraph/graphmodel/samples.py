@@ -18,8 +18,10 @@ from stipgraph.extract.spatial import spatial_vector
 from stipgraph.graphmodel.config import AUX_NAMES
 from stipgraph.graphmodel.windows import PROTOCOLS, Window
 
-INPUT_KEYS = ("pedestrian", "context", "objects", "spatial", "object_mask", "context_spatial")
-"""Model inputs: (B, T, Dp), (B, T, Dc), (B, T, N, Do), (B, T, N, 8), (B, T, N) bool, (B, T, 8)."""
+INPUT_KEYS = ("pedestrian", "context", "objects", "spatial", "object_mask", "context_spatial", "object_class")
+"""Model inputs: (B, T, Dp), (B, T, Dc), (B, T, N, Do), (B, T, N, 8), (B, T, N) bool, (B, T, 8),
+(B, T, N) int64. `object_class` is the class id of each detected object (an index into the
+cache's `object_classes`; 0 on padding), a property of the detection, not a behaviour label."""
 TARGET_KEYS = ("future", "observed", "observed_mask", "aux", "aux_mask", "label", "onset")
 """Targets: (B, K), (B, T), (B, T) bool, (B, T, n_aux), (B, T, n_aux) bool, (B,), (B,) bool."""
 
@@ -59,6 +61,7 @@ class TrackSamples:
     object_offsets: np.ndarray  # (L+1,) int64
     objects: np.ndarray  # (M, Do) float32
     spatial: np.ndarray  # (M, 8) float32
+    object_class: np.ndarray  # (M,) int64
     cross: np.ndarray  # (L,) int8, -1 unknown (all -1 without behaviour labels)
     aux: np.ndarray  # (L, n_aux) int8, -1 unknown
 
@@ -84,6 +87,7 @@ def load_track_samples(cache, video: str, track: str, context: np.ndarray) -> Tr
         object_offsets=np.asarray(arrays.object_offsets, dtype=np.int64),
         objects=np.asarray(arrays.object_features, dtype=np.float32),
         spatial=np.asarray(arrays.object_spatial, dtype=np.float32),
+        object_class=np.asarray(arrays.object_class, dtype=np.int64),
         cross=cross,
         aux=binarise_behaviour(labels, length),
     )
@@ -123,6 +127,7 @@ class SampleSet:
             needed = window.stop + (window.horizon if protocol == "paper" else 0)
             if needed > length:
                 raise ValueError(f"window {window} runs past its track ({length} boxes)")
+        self.n_object_classes = len(cache.attrs.get("object_classes") or ())
         largest = max((t.max_objects for t in self.tracks.values()), default=0)
         self.max_objects = max(largest, 1) if max_objects is None else max(max_objects, largest, 1)
         first = next(iter(self.tracks.values()), None)
@@ -174,6 +179,7 @@ class SampleSet:
         objects = np.zeros((batch, frames, n_objects, self.dims["objects"]), np.float32)
         spatial = np.zeros((batch, frames, n_objects, 8), np.float32)
         mask = np.zeros((batch, frames, n_objects), bool)
+        object_class = np.zeros((batch, frames, n_objects), np.int64)
         pedestrian, context, context_spatial, observed, aux = [], [], [], [], []
         for b, window in enumerate(windows):
             track = self.tracks[(window.video, window.track)]
@@ -190,6 +196,7 @@ class SampleSet:
             slot = np.arange(last - first) - np.repeat(offsets[:-1] - first, counts)
             objects[b, frame_of_row, slot] = track.objects[first:last]
             spatial[b, frame_of_row, slot] = track.spatial[first:last]
+            object_class[b, frame_of_row, slot] = track.object_class[first:last]
             mask[b, frame_of_row, slot] = True
         observed = np.stack(observed)
         aux = np.stack(aux)
@@ -200,6 +207,7 @@ class SampleSet:
             "spatial": torch.from_numpy(spatial),  # (B, T, N, 8)
             "object_mask": torch.from_numpy(mask),  # (B, T, N)
             "context_spatial": torch.from_numpy(np.stack(context_spatial)),  # (B, T, 8)
+            "object_class": torch.from_numpy(object_class),  # (B, T, N)
             "future": torch.from_numpy(np.stack([self._future(w) for w in windows]).astype(np.float32)),  # (B, K)
             "observed": torch.from_numpy(np.clip(observed, 0, 1).astype(np.float32)),  # (B, T)
             "observed_mask": torch.from_numpy(observed >= 0),  # (B, T)

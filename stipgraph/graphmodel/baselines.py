@@ -1,0 +1,246 @@
+"""Classical baselines: windows of a feature cache -> fitted scikit-learn models, run directories, (W, K) probabilities.
+
+Both read only the pedestrian's box over the observed frames, recovered from the
+`context_spatial` input (the pedestrian against the whole image), so they work on any feature
+mode; no label, track kind or track attribute is an input.
+
+- `constant_velocity`: the box's mean velocity over its last `VELOCITY_LAG_FRAMES` observed
+  frames is extrapolated over the future frames (paper protocol: frames 1..K; benchmark:
+  BENCHMARK_OFFSETS frames ahead, the protocol's 30..60 frames to the event, averaged); a
+  logistic regression fitted on train classifies each extrapolated box (its position, size,
+  distance from the image's vertical centre line, approach to it, the offset).
+- `boosted`: a HistGradientBoostingClassifier on hand-made box-motion features of the observed
+  window (last box, velocities over several lags, acceleration, jitter, range of motion), one
+  row per (window, future frame) with the future frame offset as a feature.
+
+Fitted estimators are stored with joblib in `model.joblib`; `model.pt` beside it holds only the
+run config (an empty state_dict) so run directories look the same to every reader.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import joblib
+import numpy as np
+import torch
+from sklearn.ensemble import HistGradientBoostingClassifier
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
+
+from stipgraph.errors import InputError
+from stipgraph.graphmodel.config import CLASSICAL_MODELS, TrainConfig
+
+ESTIMATOR_FILE = "model.joblib"
+VELOCITY_LAG_FRAMES = 5  # constant velocity: mean velocity over the last 5 frame steps
+MOTION_LAGS = (1, 3, 5, 10, 15)  # boosted: backward-difference lags in frames
+BENCHMARK_OFFSETS = (30, 45, 60)  # benchmark: frames ahead the event lies (the protocol's range)
+
+
+def window_boxes(samples) -> np.ndarray:
+    """Image-normalised pedestrian boxes (W, T, 4) x1, y1, x2, y2 of every window's observed frames."""
+    rows = []
+    for window in samples.windows:
+        spatial = samples.tracks[(window.video, window.track)].context_spatial[window.start : window.stop]  # (T, 8)
+        rows.append(np.array([0.0, 0.0, 1.0, 1.0]) - spatial[:, :4].astype(np.float64))
+    return np.stack(rows) if rows else np.zeros((0, 1, 4))
+
+
+def _centre_size(boxes: np.ndarray) -> np.ndarray:
+    """(..., 4) boxes -> (..., 4) cx, cy, w, h."""
+    return np.concatenate([(boxes[..., :2] + boxes[..., 2:]) / 2, boxes[..., 2:] - boxes[..., :2]], axis=-1)
+
+
+def _velocity(boxes: np.ndarray, lag: int) -> np.ndarray:
+    """Mean per-frame change (W, 4) of cx, cy, w, h over the last `lag` frame steps (shorter windows: all)."""
+    lag = max(1, min(lag, boxes.shape[1] - 1))
+    if boxes.shape[1] < 2:
+        return np.zeros((len(boxes), 4))
+    described = _centre_size(boxes)
+    return (described[:, -1] - described[:, -1 - lag]) / lag
+
+
+def future_offsets(protocol: str, horizon: int) -> np.ndarray:
+    """Frames ahead of the last observed frame that each prediction looks at: (K,) or BENCHMARK_OFFSETS."""
+    return np.asarray(BENCHMARK_OFFSETS if protocol == "benchmark" else range(1, horizon + 1), dtype=np.float64)
+
+
+def extrapolated_rows(boxes: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Constant-velocity features (W * len(offsets), 6), window-major.
+
+    Per future offset k: the extrapolated cx, cy, log h, |cx - 1/2|, the approach to the
+    vertical centre line |cx_T - 1/2| - |cx_k - 1/2|, and k / 30.
+    """
+    last = _centre_size(boxes[:, -1])  # (W, 4)
+    velocity = _velocity(boxes, VELOCITY_LAG_FRAMES)  # (W, 4)
+    ahead = last[:, None, :] + offsets[None, :, None] * velocity[:, None, :]  # (W, K, 4)
+    height = np.clip(ahead[..., 3], 1e-3, None)
+    distance = np.abs(ahead[..., 0] - 0.5)
+    approach = np.abs(last[:, None, 0] - 0.5) - distance
+    step = np.broadcast_to(offsets[None, :] / 30.0, distance.shape)
+    rows = np.stack([ahead[..., 0], ahead[..., 1], np.log(height), distance, approach, step], axis=-1)  # (W, K, 6)
+    return rows.reshape(-1, rows.shape[-1])
+
+
+def motion_features(boxes: np.ndarray) -> np.ndarray:
+    """Hand-made box-motion features (W, F) of the observed windows (W, T, 4).
+
+    Last box (x1, y1, x2, y2, cx, cy, w, h, log h, log aspect, |cx - 1/2|, bottom margin),
+    velocities of cx, cy, w, h over MOTION_LAGS, acceleration (lag-1 velocity now minus half a
+    window ago), the standard deviation of lag-1 cx/cy velocity, and the range of cx and cy.
+    """
+    described = _centre_size(boxes)  # (W, T, 4)
+    last = described[:, -1]
+    height = np.clip(last[:, 3], 1e-3, None)
+    width = np.clip(last[:, 2], 1e-3, None)
+    columns = [boxes[:, -1], last, np.log(height)[:, None], np.log(width / height)[:, None],
+               np.abs(last[:, :1] - 0.5), 1.0 - boxes[:, -1, 3:4]]
+    columns += [_velocity(boxes, lag) for lag in MOTION_LAGS]
+    steps = np.diff(described, axis=1) if boxes.shape[1] > 1 else np.zeros((len(boxes), 1, 4))  # (W, T-1, 4)
+    half = max(steps.shape[1] // 2, 1)
+    columns += [steps[:, -1] - steps[:, -half], steps[:, :, :2].std(axis=1),
+                described[:, :, :2].max(axis=1) - described[:, :, :2].min(axis=1)]
+    return np.concatenate(columns, axis=1)
+
+
+def boosted_rows(boxes: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """One row (W * K, F + 1) per window and future offset: the window's motion features and the offset."""
+    features = motion_features(boxes)  # (W, F)
+    repeated = np.repeat(features, len(offsets), axis=0)  # (W*K, F)
+    step = np.tile(offsets, len(features))[:, None]  # (W*K, 1)
+    return np.concatenate([repeated, step], axis=1)
+
+
+def make_estimator(name: str, seed: int):
+    """An unfitted scikit-learn estimator for a classical model name."""
+    if name == "constant_velocity":
+        return make_pipeline(StandardScaler(), LogisticRegression(class_weight="balanced", max_iter=1000))
+    if name == "boosted":
+        return HistGradientBoostingClassifier(max_iter=200, learning_rate=0.05, max_leaf_nodes=31,
+                                              l2_regularization=1.0, class_weight="balanced", random_state=seed)
+    raise ValueError(f"no classical model {name!r}; expected one of {CLASSICAL_MODELS}")
+
+
+def design_matrix(name: str, samples, protocol: str, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (W * n_offsets, F) of a sample set for model `name`, and the offsets (n_offsets,)."""
+    offsets = future_offsets(protocol, horizon)
+    boxes = window_boxes(samples)
+    rows = extrapolated_rows(boxes, offsets) if name == "constant_velocity" else boosted_rows(boxes, offsets)
+    return rows, offsets
+
+
+def row_targets(samples, protocol: str, n_offsets: int) -> np.ndarray:
+    """Row labels (W * n_offsets,): per-frame future labels (paper) or the window label repeated (benchmark)."""
+    future = samples.future_targets()  # (W, K)
+    if protocol == "benchmark":
+        return np.repeat(future[:, -1], n_offsets)
+    return future.reshape(-1)
+
+
+def probabilities(fitted: dict[str, Any], samples, horizon_frames: int | None = None) -> np.ndarray:
+    """(W, K) crossing probabilities of a fitted classical model (a dict as `run_classical` stores it)."""
+    protocol, horizon = fitted["protocol"], int(fitted["horizon_frames"])
+    horizon = horizon if horizon_frames is None else int(horizon_frames)
+    if len(samples) == 0:
+        return np.zeros((0, horizon))
+    rows, offsets = design_matrix(fitted["model"], samples, protocol, horizon)
+    prob = fitted["estimator"].predict_proba(rows)[:, 1].reshape(len(samples), len(offsets))  # (W, n_offsets)
+    return prob.mean(axis=1, keepdims=True) if protocol == "benchmark" else prob
+
+
+def _atomic(path: Path, write) -> None:
+    temporary = path.with_name(f".{path.name}.tmp")
+    write(temporary)
+    os.replace(temporary, path)
+
+
+def run_classical(cfg: TrainConfig) -> dict[str, Any]:
+    """Fit a classical baseline on the train split, score val; writes the run directory like `train.run`.
+
+    Files: config.json (the same nested format: train, model, cache, max_objects, fps, window
+    counts), model.joblib (the estimator), model.pt (config only), metrics.csv (one row).
+    """
+    from stipgraph.graphmodel.cache_reader import open_cache  # evaluate/train import this module
+    from stipgraph.graphmodel.evaluate import (CHECKPOINT_FILE, CONFIG_FILE, cache_identity, cache_max_objects,
+                                               split_metrics, split_windows)
+    from stipgraph.graphmodel.samples import SampleSet
+    from stipgraph.graphmodel.train import METRIC_COLUMNS, METRICS_FILE
+
+    try:
+        cfg = cfg.resolved()
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    if cfg.model not in CLASSICAL_MODELS:
+        raise InputError(f"{cfg.model!r} is not a classical model ({', '.join(CLASSICAL_MODELS)})")
+    started = time.perf_counter()
+    with open_cache(cfg.cache) as cache:
+        identity = cache_identity(cache)
+        fps = float(cache.fps)
+        sets = {}
+        for split in ("train", "val"):
+            windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
+                                    cfg.stride_frames)
+            if not windows:
+                raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
+                                 f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
+            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache))
+    train_set, val_set = sets["train"], sets["val"]
+    rows, offsets = design_matrix(cfg.model, train_set, cfg.protocol, cfg.horizon_frames)
+    targets = row_targets(train_set, cfg.protocol, len(offsets))
+    if np.unique(targets).size < 2:
+        raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
+    with threadpool_limits(max(1, cfg.num_threads)):
+        estimator = make_estimator(cfg.model, cfg.seed).fit(rows, targets)
+    model_config = {"model": cfg.model, "protocol": cfg.protocol, "horizon_frames": cfg.horizon_frames,
+                    "obs_frames": cfg.obs_frames, "features": "pedestrian box (from context_spatial)"}
+    fitted = dict(model_config, estimator=estimator)
+    val = split_metrics(cfg.protocol, val_set, probabilities(fitted, val_set))
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_config = {
+        "train": cfg.to_dict(),
+        "model": model_config,
+        "cache": identity,
+        "max_objects": int(train_set.max_objects),
+        "fps": fps,
+        "train_windows": len(train_set),
+        "val_windows": len(val_set),
+    }
+    _atomic(out / CONFIG_FILE, lambda path: path.write_text(json.dumps(run_config, indent=2) + "\n"))
+    _atomic(out / ESTIMATOR_FILE, lambda path: joblib.dump(fitted, path))
+    _atomic(out / CHECKPOINT_FILE, lambda path: torch.save({"state_dict": {}, "config": run_config, "epoch": 1}, path))
+    seconds = time.perf_counter() - started
+    row = {"epoch": 1, "train_loss": None, "val_loss": None, "val_auc": val["auc"],
+           "val_accuracy_mean": val["accuracy_mean"], "val_accuracy_last": val["accuracy_last"], "val_f1": val["f1"],
+           "val_ece": val["ece"], "seconds": seconds, "best": 1}
+
+    def write_metrics(path: Path) -> None:
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(METRIC_COLUMNS)
+            writer.writerow(["" if row.get(c) is None else row.get(c) for c in METRIC_COLUMNS])
+
+    _atomic(out / METRICS_FILE, write_metrics)
+    return {"run_dir": str(out), "best_epoch": 1, "val": val, "history": [row], "train_windows": len(train_set),
+            "val_windows": len(val_set), "seconds": seconds}
+
+
+def predict_classical(run_dir: str | Path, samples, horizon_frames: int | None = None) -> np.ndarray:
+    """(W, K) probabilities of a classical run directory (or a file inside it) on a `SampleSet`."""
+    run_dir = Path(run_dir)
+    run_dir = run_dir.parent if run_dir.is_file() else run_dir
+    path = run_dir / ESTIMATOR_FILE
+    if not path.is_file():
+        raise InputError("missing; is this a classical run directory written by `stipgraph train`?", path=path)
+    fitted = joblib.load(path)
+    if samples.protocol != fitted["protocol"]:
+        fitted = dict(fitted, protocol=samples.protocol)
+    return probabilities(fitted, samples, horizon_frames)

@@ -1,0 +1,352 @@
+"""Every ablation switch of `GraphIntentModel` changes the computation it names; concat; init; aux weights."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stipgraph.extract.spatial import spatial_vector
+from stipgraph.graphmodel.config import AUX_NAMES, ModelConfig, TrainConfig, aux_loss_weights
+from stipgraph.graphmodel.model import (
+    CONTRACT_KEYS,
+    GraphIntentModel,
+    boxes_from_spatial,
+    build_adjacency,
+    build_full_adjacency,
+    build_model,
+    initialise_from,
+    pairwise_spatial,
+    switching_logits,
+)
+from stipgraph.graphmodel.samples import context_spatial_vectors
+
+torch.set_num_threads(2)
+
+
+def inputs(batch=3, frames=5, n_objects=4, dims=(6, 4, 5), seed=0, n_classes=3):
+    generator = torch.Generator().manual_seed(seed)
+    dp, dc, do = dims
+    mask = torch.rand(batch, frames, n_objects, generator=generator) > 0.4
+    mask[:, :, :2] = True
+    return {
+        "pedestrian": torch.randn(batch, frames, dp, generator=generator),
+        "context": torch.randn(batch, frames, dc, generator=generator),
+        "objects": torch.randn(batch, frames, n_objects, do, generator=generator),
+        "spatial": torch.randn(batch, frames, n_objects, 8, generator=generator),
+        "object_mask": mask,
+        "context_spatial": torch.randn(batch, frames, 8, generator=generator),
+        "object_class": torch.randint(0, n_classes, (batch, frames, n_objects), generator=generator),
+    }
+
+
+def config(**kwargs) -> ModelConfig:
+    base = dict(pedestrian_dim=6, context_dim=4, object_dim=5, hidden_size=16, edge_dim=8, horizon_frames=7,
+                dropout=0.0, n_object_classes=3)
+    base.update(kwargs)
+    return ModelConfig(**base)
+
+
+def model_of(seed=0, **kwargs) -> GraphIntentModel:
+    torch.manual_seed(seed)
+    return build_model(config(**kwargs)).eval()
+
+
+def param_names(model) -> set[str]:
+    return {name for name, _ in model.named_parameters()}
+
+
+def outputs(model, data):
+    with torch.no_grad():
+        return model(**data)
+
+
+def transplant(source, target):
+    """Copy the parameters the two models share by name and shape into `target`."""
+    mine = target.state_dict()
+    shared = {k: v for k, v in source.state_dict().items() if k in mine and mine[k].shape == v.shape}
+    target.load_state_dict(shared, strict=False)
+    return set(shared)
+
+
+def assert_contract(out, batch=3, frames=5, horizon=7):
+    assert set(CONTRACT_KEYS) <= set(out)
+    assert out["future_logits"].shape == (batch, horizon)
+    assert out["observed_logits"].shape == (batch, frames)
+    assert out["aux_logits"].shape == (batch, frames, len(AUX_NAMES))
+    for key in CONTRACT_KEYS:
+        assert torch.isfinite(out[key]).all(), key
+
+
+SWITCHES = [
+    dict(graph_layers=0), dict(graph_layers=1), dict(graph_layers=3), dict(graph_layers=3, shared_graph_weights=False),
+    dict(graph_type="fully_connected"), dict(graph_type="fully_connected", fully_connected_edges="uniform"),
+    dict(temporal=False), dict(temporal=False, temporal_pool="mean"), dict(pedestrian_gru=False),
+    dict(context_gru=True), dict(features="pedestrian_only"), dict(features="with_object_class"), dict(model="concat"),
+    dict(model="concat", temporal=False), dict(features="pedestrian_only", temporal=False),
+    dict(future_head="switching"), dict(model="concat", future_head="switching"),
+]
+
+
+@pytest.mark.parametrize("switches", SWITCHES, ids=lambda s: ",".join(f"{k}={v}" for k, v in s.items()))
+def test_every_switch_keeps_the_contract_and_trains_every_parameter(switches):
+    model = build_model(config(**switches))
+    out = model(**inputs())
+    assert_contract(out)
+    loss = out["future_logits"].sum() + out["observed_logits"].sum() + out["aux_logits"].sum()
+    loss.backward()
+    for name, parameter in model.named_parameters():
+        assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), name
+        assert parameter.grad.abs().sum() > 0, name
+
+
+def test_graph_layers_and_weight_sharing_set_the_graph_parameters():
+    counts = {layers: len(model_of(graph_layers=layers).graph_weights) for layers in range(4)}
+    assert counts == {0: 0, 1: 1, 2: 1, 3: 1}
+    assert len(model_of(graph_layers=3, shared_graph_weights=False).graph_weights) == 3
+    data = inputs()
+    results = {}
+    for layers in range(4):
+        model = model_of(graph_layers=layers)
+        if layers:
+            transplant(model_of(graph_layers=1), model)  # same W, only the number of convolutions differs
+        results[layers] = outputs(model, data)["future_logits"]
+    for a in range(4):
+        for b in range(a + 1, 4):
+            assert not torch.allclose(results[a], results[b]), (a, b)
+    shared, separate = model_of(graph_layers=2), model_of(graph_layers=2, shared_graph_weights=False)
+    transplant(shared, separate)
+    torch.testing.assert_close(separate.graph_weights[0], shared.graph_weights[0])
+    assert not torch.allclose(outputs(shared, data)["future_logits"], outputs(separate, data)["future_logits"])
+
+
+def test_full_adjacency_adds_off_star_entries():
+    weights = torch.tensor([[[0.3, 0.5, 0.7, 0.9]]])  # context, three objects (the second padded)
+    mask = torch.tensor([[[True, False, True]]])
+    pairs = torch.full((1, 1, 4, 4), 0.25)
+    star = build_adjacency(weights, mask)[0, 0]
+    full = build_full_adjacency(weights, pairs, mask)[0, 0]
+    torch.testing.assert_close(full[0], star[0])  # the pedestrian's edges are the star's
+    torch.testing.assert_close(full, full.T)
+    real = [0, 1, 2, 4]
+    for i in real[1:]:
+        for j in real[1:]:
+            assert full[i, j].item() == pytest.approx(1.0 if i == j else 0.25), (i, j)
+            if i != j:
+                assert star[i, j] == 0
+    assert torch.all(full[3] == 0) and torch.all(full[:, 3] == 0)  # padding stays disconnected
+
+
+def test_pairwise_spatial_matches_the_extractor():
+    width, height = 1000.0, 500.0
+    pedestrian = np.array([[100.0, 50.0, 300.0, 250.0]])
+    objects = np.array([[400.0, 100.0, 450.0, 200.0], [50.0, 300.0, 120.0, 480.0]])
+    spatial = torch.as_tensor(spatial_vector(pedestrian, objects, width, height))[None, None]  # (1, 1, 2, 8)
+    context_spatial = torch.as_tensor(context_spatial_vectors(pedestrian, width, height))[None]  # (1, 1, 8)
+    boxes = boxes_from_spatial(spatial, context_spatial)  # (1, 1, 3, 4)
+    scale = np.array([width, height, width, height])
+    np.testing.assert_allclose(boxes[0, 0, 1:].numpy(), objects / scale, atol=1e-6)
+    np.testing.assert_allclose(boxes[0, 0, 0].numpy(), [0, 0, 1, 1], atol=1e-6)
+    pairs = pairwise_spatial(boxes)[0, 0]  # (3, 3, 8)
+    np.testing.assert_allclose(pairs[1, 2].numpy(), spatial_vector(objects[0], objects[1:], width, height)[0], atol=1e-6)
+    image = np.array([0.0, 0.0, width, height])
+    np.testing.assert_allclose(pairs[0, 1].numpy(), spatial_vector(image, objects[:1], width, height)[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("edges", ["learned", "uniform"])
+def test_fully_connected_graph_changes_outputs_with_the_same_parameters(edges):
+    star = model_of()
+    full = model_of(graph_type="fully_connected", fully_connected_edges=edges)
+    assert param_names(star) == param_names(full)  # the same learned functions, applied to more pairs
+    full.load_state_dict(star.state_dict())
+    data = inputs()
+    a, b = outputs(star, data), outputs(full, data)
+    torch.testing.assert_close(a["edge_weights"], b["edge_weights"])
+    assert not torch.allclose(a["future_logits"], b["future_logits"])
+
+
+def test_no_temporal_model_has_no_gru_and_pools_frames():
+    last, mean = model_of(temporal=False), model_of(temporal=False, temporal_pool="mean")
+    for model in (last, mean):
+        assert not any(isinstance(m, torch.nn.GRU) for m in model.modules())
+    mean.load_state_dict(last.state_dict())
+    data = inputs()
+    assert not torch.allclose(outputs(last, data)["future_logits"], outputs(mean, data)["future_logits"])
+    # frame t's observed logit depends on frame t only
+    changed = dict(data, pedestrian=data["pedestrian"].clone())
+    changed["pedestrian"][:, 0] += 5.0
+    a, b = outputs(last, data)["observed_logits"], outputs(last, changed)["observed_logits"]
+    assert not torch.allclose(a[:, 0], b[:, 0])
+    torch.testing.assert_close(a[:, 1:], b[:, 1:])
+    assert any(isinstance(m, torch.nn.GRU) for m in model_of().modules())
+
+
+def test_pedestrian_gru_switch():
+    full, ablated = model_of(), model_of(pedestrian_gru=False)
+    assert {n for n in param_names(full) if n.startswith("pedestrian_gru.")}
+    assert not {n for n in param_names(ablated) if n.startswith("pedestrian_gru.")}
+    assert param_names(ablated) < param_names(full)
+    transplant(full, ablated)
+    data = inputs()
+    assert not torch.allclose(outputs(full, data)["future_logits"], outputs(ablated, data)["future_logits"])
+
+
+def test_extra_context_gru_reads_the_refined_objects():
+    base, extra = model_of(), model_of(context_gru=True)
+    added = param_names(extra) - param_names(base)
+    assert added and all(name.startswith(("extra_context_gru.", "aggregate_gru.")) for name in added | (
+        param_names(base) - param_names(extra)))
+    assert extra.aggregate_gru.input_size == 3 * 16 and base.aggregate_gru.input_size == 2 * 16
+    with pytest.raises(ValueError):
+        config(context_gru=True, features="pedestrian_only")
+
+
+def test_pedestrian_only_ignores_context_and_objects():
+    model = model_of(features="pedestrian_only")
+    assert not {n for n in param_names(model) if n.startswith(("embed_context", "embed_object", "edge_", "context_gru"))}
+    data = inputs()
+    reference = outputs(model, data)
+    assert "edge_weights" not in reference
+    changed = dict(data, context=data["context"] + 3.0, objects=-data["objects"], spatial=data["spatial"] * 4.0,
+                   object_mask=~data["object_mask"], context_spatial=data["context_spatial"] + 1.0,
+                   object_class=(data["object_class"] + 1) % 3)
+    again = outputs(model, changed)
+    for key in CONTRACT_KEYS:
+        torch.testing.assert_close(again[key], reference[key])
+    moved = outputs(model, dict(data, pedestrian=data["pedestrian"] + 1.0))
+    assert not torch.allclose(moved["future_logits"], reference["future_logits"])
+    # the default model does read them
+    default = model_of()
+    assert not torch.allclose(outputs(default, changed)["future_logits"], outputs(default, data)["future_logits"])
+
+
+def test_object_class_is_embedded_into_real_object_nodes():
+    model = model_of(features="with_object_class")
+    assert model.embed_class.num_embeddings == 3
+    data = inputs()
+    reference = outputs(model, data)["future_logits"]
+    mask = data["object_mask"]
+    padded_only = data["object_class"].clone()
+    padded_only[~mask] = (padded_only[~mask] + 1) % 3
+    torch.testing.assert_close(outputs(model, dict(data, object_class=padded_only))["future_logits"], reference)
+    relabelled = data["object_class"].clone()
+    relabelled[mask] = (relabelled[mask] + 1) % 3
+    assert not torch.allclose(outputs(model, dict(data, object_class=relabelled))["future_logits"], reference)
+    # the default model ignores classes, and a model that needs them says so
+    default = model_of()
+    torch.testing.assert_close(outputs(default, dict(data, object_class=relabelled))["future_logits"],
+                               outputs(default, data)["future_logits"])
+    with pytest.raises(ValueError, match="object_class"):
+        model(**{k: v for k, v in data.items() if k != "object_class"})
+    with pytest.raises(ValueError, match="n_object_classes"):
+        config(features="with_object_class", n_object_classes=0)
+
+
+def test_concat_has_no_graph_but_reads_real_objects():
+    concat = model_of(model="concat")
+    names = param_names(concat)
+    assert not {n for n in names if n.startswith(("edge_", "graph_weights"))}
+    assert {n for n in names if n.startswith("embed_union")}
+    assert {"pedestrian_gru.weight_ih_l0", "context_gru.weight_ih_l0", "aggregate_gru.weight_ih_l0"} <= names
+    data = inputs()
+    reference = outputs(concat, data)
+    assert "edge_weights" not in reference
+    mask = data["object_mask"]
+    padded = dict(data, objects=data["objects"].clone(), spatial=data["spatial"].clone())
+    padded["objects"][~mask] = 50.0
+    padded["spatial"][~mask] = -50.0
+    torch.testing.assert_close(outputs(concat, padded)["future_logits"], reference["future_logits"])
+    moved = dict(data, objects=data["objects"].clone())
+    moved["objects"][mask] += 1.0
+    assert not torch.allclose(outputs(concat, moved)["future_logits"], reference["future_logits"])
+
+
+def test_initialise_graph_from_a_concat_checkpoint(tmp_path: Path):
+    concat = model_of(seed=1, model="concat")
+    concat.set_feature_stats({name: (torch.full((dim,), 0.5), torch.full((dim,), 2.0)) for name, dim in
+                              (("pedestrian", 6), ("context", 4), ("objects", 5), ("spatial", 8),
+                               ("context_spatial", 8))})
+    run = tmp_path / "concat_run"
+    run.mkdir()
+    torch.save({"state_dict": concat.state_dict(), "config": {}, "epoch": 3}, run / "model.pt")
+    graph = model_of(seed=2)
+    before = {k: v.clone() for k, v in graph.state_dict().items()}
+    loaded = initialise_from(graph, run)
+    assert loaded == sorted(loaded)
+    expected = {"embed_pedestrian.0.weight", "embed_object.0.weight", "embed_context.0.weight",
+                "pedestrian_gru.weight_hh_l0", "context_gru.weight_ih_l0", "aggregate_gru.weight_ih_l0",
+                "prediction_gru.weight_ih_l0", "future_head.weight", "pedestrian_mean", "spatial_std"}
+    assert expected <= set(loaded)
+    assert not any(name.startswith(("edge_", "graph_weights", "embed_union")) for name in loaded)
+    state = graph.state_dict()
+    for name in loaded:
+        torch.testing.assert_close(state[name], concat.state_dict()[name])
+    for name in set(state) - set(loaded):
+        torch.testing.assert_close(state[name], before[name])
+    assert initialise_from(model_of(seed=3), run / "model.pt") == loaded
+    with pytest.raises(ValueError, match="matches"):
+        torch.save({"state_dict": {"unrelated": torch.zeros(2)}}, tmp_path / "other.pt")
+        initialise_from(graph, tmp_path / "other.pt")
+
+
+def test_aux_loss_weights():
+    equal = aux_loss_weights(0.2, None)
+    assert len(equal) == len(AUX_NAMES) and sum(equal) == pytest.approx(0.2)
+    assert len(set(equal)) == 1
+    weighted = aux_loss_weights(1.0, {"look": 3.0, "nod": 0.0})
+    assert weighted[AUX_NAMES.index("nod")] == 0.0
+    assert weighted[AUX_NAMES.index("look")] == pytest.approx(3 * weighted[AUX_NAMES.index("action")])
+    assert sum(weighted) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="unknown auxiliary"):
+        aux_loss_weights(1.0, {"cross": 1.0})
+    with pytest.raises(ValueError):
+        TrainConfig(cache=Path("c.h5"), out=Path("o"), aux_weights={"speed": 1.0}).resolved()
+
+
+def test_train_config_round_trip_and_model_config_from_train(tmp_path: Path):
+    cfg = TrainConfig(cache=tmp_path / "c.h5", out=tmp_path / "run", graph_type="fully_connected", temporal=False,
+                      features="with_object_class", init=tmp_path / "concat", aux_weights={"look": 2.0},
+                      hidden_size=24).resolved()
+    again = TrainConfig.from_dict(cfg.to_dict())
+    assert again == cfg and isinstance(again.init, Path)
+    identity = {"pedestrian_dim": 6, "context_dim": 4, "object_dim": 5}
+    model_cfg = ModelConfig.from_train(cfg, identity, n_object_classes=6)
+    assert (model_cfg.graph_type, model_cfg.temporal, model_cfg.features, model_cfg.hidden_size) == (
+        "fully_connected", False, "with_object_class", 24)
+    assert model_cfg.n_object_classes == 6 and model_cfg.horizon_frames == 30
+    assert ModelConfig.from_dict(model_cfg.to_dict()) == model_cfg
+    assert ModelConfig.from_train(dataclasses.replace(cfg, features="with_context"), identity, 6).n_object_classes == 0
+    for bad in (dict(graph_type="ring"), dict(features="pose"), dict(temporal_pool="max"), dict(model="lstm")):
+        with pytest.raises(ValueError):
+            TrainConfig(cache=tmp_path / "c.h5", out=tmp_path / "run", **bad).resolved()
+
+
+def test_switching_logits_follow_the_two_state_formula():
+    k = torch.arange(1, 6, dtype=torch.float64)
+    never = torch.full((1, 5), -40.0, dtype=torch.float64)
+    half = torch.zeros((1, 5), dtype=torch.float64)
+    prob = lambda now, start, stop: torch.sigmoid(switching_logits(torch.tensor([[now]], dtype=torch.float64),
+                                                                   torch.stack([start, stop], dim=-1)))[0]
+    torch.testing.assert_close(prob(-40.0, half, never), 1 - 0.5 ** k, atol=1e-4, rtol=0)  # not crossing: starts
+    torch.testing.assert_close(prob(40.0, never, half), 0.5 ** k, atol=1e-4, rtol=0)  # crossing: stops
+    torch.testing.assert_close(prob(0.0, never, never), torch.full((5,), 0.5, dtype=torch.float64))
+    rising = prob(-2.0, torch.full((1, 5), -1.0, dtype=torch.float64), never)
+    assert torch.all(rising[1:] > rising[:-1])
+
+
+def test_switching_head_continues_the_observed_state():
+    model = model_of(future_head="switching")
+    assert model.future_head.out_features == 2
+    with torch.no_grad():
+        model.future_head.bias.fill_(-30.0)  # no start, no stop: the future is the last observed state
+        model.future_head.weight.zero_()
+    out = outputs(model, inputs())
+    now = torch.sigmoid(out["observed_logits"][:, -1:]).expand(-1, 7)
+    torch.testing.assert_close(torch.sigmoid(out["future_logits"]), now, atol=1e-4, rtol=0)
+    short = outputs(model, dict(inputs(), horizon_frames=3))["future_logits"]
+    torch.testing.assert_close(short, out["future_logits"][:, :3])
+    with pytest.raises(ValueError):
+        config(future_head="switching", temporal=False)

@@ -1,0 +1,242 @@
+"""Baselines: `build_model` keeps the forward contract for every neural model, each learns a planted
+rule, and the classical models fit, write a run directory and predict from it."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from stipgraph.graphmodel import baselines
+from stipgraph.graphmodel.cache_reader import open_cache
+from stipgraph.graphmodel import evaluate
+from stipgraph.graphmodel.config import AUX_NAMES, CLASSICAL_MODELS, NEURAL_MODELS, EvalConfig, ModelConfig, TrainConfig
+from stipgraph.graphmodel.evaluate import split_metrics, split_windows
+from stipgraph.graphmodel.model import CONTRACT_KEYS, build_model
+from stipgraph.graphmodel.samples import INPUT_KEYS, SampleSet
+from stipgraph.graphmodel.train import METRIC_COLUMNS
+
+torch.set_num_threads(2)
+
+
+def random_inputs(batch=4, frames=6, n_objects=3, dims=(6, 4, 5), seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    dp, dc, do = dims
+    mask = torch.rand(batch, frames, n_objects, generator=generator) > 0.3
+    return {
+        "pedestrian": torch.randn(batch, frames, dp, generator=generator),
+        "context": torch.randn(batch, frames, dc, generator=generator),
+        "objects": torch.randn(batch, frames, n_objects, do, generator=generator),
+        "spatial": torch.randn(batch, frames, n_objects, 8, generator=generator),
+        "object_mask": mask,
+        "context_spatial": torch.randn(batch, frames, 8, generator=generator),
+        "object_class": torch.zeros(batch, frames, n_objects, dtype=torch.long),
+    }
+
+
+def small_config(**kwargs) -> ModelConfig:
+    base = dict(pedestrian_dim=6, context_dim=4, object_dim=5, hidden_size=16, edge_dim=8, horizon_frames=7, dropout=0.0)
+    base.update(kwargs)
+    return ModelConfig(**base)
+
+
+@pytest.mark.parametrize("name", NEURAL_MODELS)
+def test_build_model_keeps_the_forward_contract(name):
+    model = build_model(small_config(model=name)).eval()
+    data = random_inputs()
+    assert set(data) == set(INPUT_KEYS)
+    out = model(**data)
+    assert set(CONTRACT_KEYS) <= set(out)
+    assert out["future_logits"].shape == (4, 7)
+    assert out["observed_logits"].shape == (4, 6)
+    assert out["aux_logits"].shape == (4, 6, len(AUX_NAMES))
+    torch.testing.assert_close(model(**data, horizon_frames=3)["future_logits"], out["future_logits"][:, :3])
+    with pytest.raises(ValueError):
+        model(**data, horizon_frames=8)
+    stats = {name: (np.zeros(dim), np.full(dim, 2.0)) for name, dim in
+             (("pedestrian", 6), ("context", 4), ("objects", 5), ("spatial", 8), ("context_spatial", 8))}
+    model.set_feature_stats(stats)
+    assert "pedestrian_std" in model.state_dict()
+    with pytest.raises(ValueError):
+        build_model(small_config(model="constant_velocity"))
+
+
+def test_box_gru_reads_the_pedestrian_only():
+    model = build_model(small_config(model="gru_boxes")).eval()
+    data = random_inputs()
+    reference = model(**data)["future_logits"]
+    others = dict(data, context=data["context"] * 3, objects=data["objects"] + 1, spatial=-data["spatial"],
+                  context_spatial=data["context_spatial"] + 2)
+    torch.testing.assert_close(model(**others)["future_logits"], reference)
+    assert not torch.allclose(model(**dict(data, pedestrian=data["pedestrian"] + 1))["future_logits"], reference)
+
+
+def test_cnn_is_causal_over_observed_frames():
+    model = build_model(small_config(model="cnn1d")).eval()
+    data = random_inputs()
+    changed = dict(data, pedestrian=data["pedestrian"].clone())
+    changed["pedestrian"][:, -1] += 3.0
+    a, b = model(**data)["observed_logits"], model(**changed)["observed_logits"]
+    torch.testing.assert_close(a[:, :-1], b[:, :-1])
+    assert not torch.allclose(a[:, -1], b[:, -1])
+
+
+def trend_scenes(n, frames, seed):
+    """Label 1 iff pedestrian feature 0 rises over the window (its level alone says nothing)."""
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(0, 2, n)
+    slope = np.where(labels == 1, 1.0, -1.0) * rng.uniform(0.5, 1.0, n)
+    t = np.linspace(-0.5, 0.5, frames)
+    pedestrian = rng.normal(0, 1, (n, frames, 6))
+    pedestrian[:, :, 0] = rng.normal(0, 1, (n, 1)) + slope[:, None] * t + rng.normal(0, 0.05, (n, frames))
+    data = {key: torch.as_tensor(value) for key, value in random_inputs(n, frames, seed=seed).items()}
+    data["pedestrian"] = torch.as_tensor(pedestrian, dtype=torch.float32)
+    return data, torch.as_tensor(labels, dtype=torch.float32)
+
+
+def pooled_object_scenes(n, frames, seed):
+    """Label 1 iff some real object carries a high feature 0 (a pooled-objects rule)."""
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(0, 2, n)
+    data = random_inputs(n, frames, seed=seed)
+    objects = data["objects"].clone()
+    objects[..., 0] = torch.as_tensor(rng.uniform(-2.0, 0.0, objects.shape[:3]), dtype=torch.float32)
+    carrier = torch.as_tensor(rng.integers(0, objects.shape[2], n))
+    for i in np.flatnonzero(labels):
+        objects[i, :, carrier[i], 0] = 2.5
+        data["object_mask"][i, :, carrier[i]] = True
+    data["objects"] = objects
+    return data, torch.as_tensor(labels, dtype=torch.float32)
+
+
+def fit_and_score(name, scenes, epochs, hidden=16, frames=6, horizon=3):
+    torch.manual_seed(0)
+    train_inputs, train_labels = scenes(384, frames, seed=0)
+    test_inputs, test_labels = scenes(256, frames, seed=1)
+    model = build_model(small_config(model=name, hidden_size=hidden, horizon_frames=horizon))
+    optimiser = torch.optim.Adam(model.parameters(), lr=5e-3)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(epochs):
+        for batch in torch.randperm(len(train_labels), generator=generator).split(64):
+            optimiser.zero_grad()
+            logits = model(**{k: v[batch] for k, v in train_inputs.items()})["future_logits"]
+            F.binary_cross_entropy_with_logits(logits, train_labels[batch, None].expand(-1, horizon)).backward()
+            optimiser.step()
+    model.eval()
+    with torch.no_grad():
+        prob = torch.sigmoid(model(**test_inputs)["future_logits"][:, -1])
+    return ((prob > 0.5).float() == test_labels).float().mean().item()
+
+
+@pytest.mark.parametrize("name", ["gru_boxes", "cnn1d"])
+def test_pedestrian_baselines_learn_a_planted_trend(name):
+    accuracy = fit_and_score(name, trend_scenes, epochs=12)
+    assert accuracy > 0.9, accuracy  # chance is about 0.5
+
+
+def test_concat_learns_a_planted_object_rule():
+    accuracy = fit_and_score("concat", pooled_object_scenes, epochs=8)
+    assert accuracy > 0.9, accuracy
+
+
+def moving_boxes(n, frames, seed):
+    """Image-normalised boxes (n, frames, 4) moving with a constant velocity plus jitter."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(0.05, 0.95, n)
+    velocity = rng.uniform(-0.01, 0.01, n)
+    t = np.arange(frames)
+    cx = start[:, None] + velocity[:, None] * t + rng.normal(0, 0.0005, (n, frames))
+    half_width, top, bottom = 0.02, 0.4, 0.7
+    boxes = np.stack([cx - half_width, np.full_like(cx, top), cx + half_width, np.full_like(cx, bottom)], axis=-1)
+    return boxes, start + velocity * (frames - 1), velocity
+
+
+def test_constant_velocity_learns_where_the_box_will_be():
+    frames, offsets = 10, np.arange(1, 21, dtype=np.float64)
+
+    def data(seed):
+        boxes, last, velocity = moving_boxes(600, frames, seed)
+        future = last[:, None] + velocity[:, None] * offsets[None, :]  # (W, K) true future centres
+        labels = (np.abs(future - 0.5) < 0.15).astype(np.int64)  # inside the central band
+        return baselines.extrapolated_rows(boxes, offsets), labels.reshape(-1)
+
+    rows, labels = data(0)
+    estimator = baselines.make_estimator("constant_velocity", 0).fit(rows, labels)
+    test_rows, test_labels = data(1)
+    accuracy = (estimator.predict(test_rows) == test_labels).mean()
+    assert 0.2 < test_labels.mean() < 0.8
+    assert accuracy > 0.9, accuracy
+
+
+def test_boosted_learns_a_motion_rule():
+    frames, offsets = 10, np.arange(1, 6, dtype=np.float64)
+
+    def data(seed):
+        boxes, _, velocity = moving_boxes(300, frames, seed)
+        labels = np.repeat((np.abs(velocity) > 0.005).astype(np.int64), len(offsets))  # moving fast sideways
+        return baselines.boosted_rows(boxes, offsets), labels
+
+    rows, labels = data(0)
+    assert rows.shape == (300 * 5, baselines.motion_features(moving_boxes(2, frames, 0)[0]).shape[1] + 1)
+    estimator = baselines.make_estimator("boosted", 0).fit(rows, labels)
+    test_rows, test_labels = data(1)
+    assert (estimator.predict(test_rows) == test_labels).mean() > 0.9
+
+
+def test_window_boxes_come_from_the_context_spatial_input(tiny_cache):
+    with open_cache(tiny_cache) as cache:
+        windows = split_windows(cache, "train", "paper", 10, 10, "beh", 9)
+        samples = SampleSet(cache, windows, "paper")
+        window = windows[0]
+        arrays = cache.load_track(window.video, window.track)
+        width, height = cache.video_size(window.video)
+    boxes = baselines.window_boxes(samples)
+    assert boxes.shape == (len(windows), 10, 4)
+    expected = arrays.boxes[window.start : window.stop] / np.array([width, height, width, height])
+    np.testing.assert_allclose(boxes[0], expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", CLASSICAL_MODELS)
+@pytest.mark.parametrize("protocol", ["paper", "benchmark"])
+def test_classical_run_directory_and_prediction(tiny_cache, tmp_path: Path, name, protocol):
+    paper = protocol == "paper"
+    cfg = TrainConfig(cache=tiny_cache, out=tmp_path / "run", model=name, protocol=protocol, subset="all",
+                      obs_frames=10 if paper else None, horizon_frames=10, stride_frames=5, num_threads=1,
+                      progress=False)
+    summary = baselines.run_classical(cfg)
+    run = tmp_path / "run"
+    for file in ("config.json", "model.pt", "model.joblib", "metrics.csv"):
+        assert (run / file).is_file(), file
+    run_config = json.loads((run / "config.json").read_text())
+    assert {"train", "model", "cache", "max_objects", "fps", "train_windows", "val_windows"} <= set(run_config)
+    assert run_config["train"]["model"] == name and run_config["model"]["horizon_frames"] == (10 if paper else 1)
+    assert TrainConfig.from_dict(run_config["train"]).model == name
+    with open(run / "metrics.csv") as handle:
+        rows = list(csv.reader(handle))
+    assert tuple(rows[0]) == METRIC_COLUMNS and len(rows) == 2
+    resolved = cfg.resolved()
+    with open_cache(tiny_cache) as cache:
+        windows = split_windows(cache, "val", protocol, resolved.obs_frames, resolved.horizon_frames, "all", 5)
+        samples = SampleSet(cache, windows, protocol)
+    prob = baselines.predict_classical(run, samples)
+    assert prob.shape == (len(windows), 10 if paper else 1)
+    assert np.all((prob >= 0) & (prob <= 1))
+    assert split_metrics(protocol, samples, prob)["accuracy_mean"] == pytest.approx(summary["val"]["accuracy_mean"])
+    if paper:
+        np.testing.assert_allclose(baselines.predict_classical(run / "model.pt", samples, 4), prob[:, :4])
+    result = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run, split="val", num_threads=1))  # `stipgraph eval`
+    assert result["accuracy_mean"] == pytest.approx(summary["val"]["accuracy_mean"])
+
+
+def test_classical_refuses_neural_names(tiny_cache, tmp_path: Path):
+    from stipgraph.errors import InputError
+
+    with pytest.raises(InputError):
+        baselines.run_classical(TrainConfig(cache=tiny_cache, out=tmp_path / "run", model="graph", progress=False))
+    with pytest.raises(InputError):
+        baselines.predict_classical(tmp_path / "nowhere", None)
