@@ -26,7 +26,7 @@ DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16}
 AUX_NAMES = ("action", "look", "nod", "hand_gesture", "reaction")
 """Auxiliary behaviour targets, binarised: walking, looking, nodding, any gesture, any reaction."""
 
-_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out", "init"}
+_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out", "init", "reliability_out"}
 
 C = TypeVar("C")
 
@@ -219,6 +219,10 @@ class TrainConfig:
     aux_weights: dict[str, float] | None = None  # relative weight per AUX_NAMES name; see aux_loss_weights
     observed_weight: float = 0.5  # weight of the observed-frame crossing loss
     grad_clip: float = 5.0
+    patience: int = 5  # early stopping: epochs without a better val score (0: never stop early)
+    lr_schedule: str = "cosine"  # cosine | plateau | none
+    min_lr: float = 0.0
+    resume: bool = False  # continue RUN/last.pt
     device: str = "cpu"
     num_threads: int = 2
     progress: bool = True
@@ -269,6 +273,7 @@ class EvalConfig:
     subset: str | None = None  # None: the run's
     stride_frames: int | None = None  # None: the run's (paper windows)
     json_out: Path | None = None
+    reliability_out: Path | None = None  # reliability diagram PNG, before/after calibration
     batch_size: int = 256
     device: str = "cpu"
     num_threads: int = 2
