@@ -13,10 +13,13 @@ peak reset through `/proc/self/clear_refs` where the kernel allows, else `ru_max
   RSS growth (`loop_rss_growth_mb`, up to the join) should not depend on the number of videos:
   ratios (4x over 1x) near 1. Joining the parts into `X.h5` then adds RSS outside Python
   (HDF5's object copy and metadata cache) that rises with the objects copied and levels off.
-- training: `train.run` for `--epochs` epochs. `SampleSet` loads every window's track arrays of
-  the train and val splits before the first epoch (by design: digests are checked up front and
-  batches are cut from memory), so its peak grows with the number of windows; `held_arrays_mb`
-  is the bytes of those arrays, measured after the run.
+- training: `train.run` for `--epochs` epochs, twice per data size: `resident` (resident_mb 0:
+  every train and val track held from before the first epoch, so its peak grows with the number
+  of windows) and `streaming` (tracks read from the cache through a store bounded to
+  `--resident-mb` per split, epochs shuffled by chunks of videos). `held_arrays_mb` is the most
+  bytes of track arrays the sample sets held at once; `track_loads` counts track reads. What
+  still grows in streaming mode is per window, not per frame: the window list and the val
+  predictions and targets (a few bytes per window-frame).
 """
 
 from __future__ import annotations
@@ -34,17 +37,6 @@ import time
 import tracemalloc
 from pathlib import Path
 from typing import Any
-
-STREAMING_NOTE = (
-    "Training memory grows with the number of windows because SampleSet keeps every track's arrays "
-    "(pedestrian, context rows, objects, spatial) of train and val in memory. To stream: keep only the "
-    "window list (video, track, start) in memory, load tracks on demand through cache_reader.load_track "
-    "(it already verifies each array's digest on read) into a bounded LRU, order each epoch's batches by "
-    "shuffled video chunks so one chunk's tracks are read once, and compute the feature statistics in one "
-    "streaming pass (running sums) instead of over the loaded arrays; up-front verification would become "
-    "a separate check_cache pass."
-)
-
 
 def _status_kb(field: str) -> int | None:
     try:
@@ -134,9 +126,9 @@ def child_extract(root: Path, out: Path, trace: bool) -> dict[str, Any]:
 
 
 def child_train(
-    cache: Path, out: Path, trace: bool, epochs: int, obs: int, horizon: int, stride: int
+    cache: Path, out: Path, trace: bool, epochs: int, obs: int, horizon: int, stride: int, resident_mb: float
 ) -> dict[str, Any]:
-    """One training run on `cache`, measured, with the bytes of the track arrays its sample sets hold."""
+    """One training run on `cache`, measured, with the most bytes of track arrays its sample sets held."""
     import torch
 
     from stipgraph.graphmodel import train
@@ -153,18 +145,16 @@ def child_train(
 
     SampleSet.__init__ = recording_init  # type: ignore[method-assign]
     cfg = TrainConfig(cache=cache, out=out, obs_frames=obs, horizon_frames=horizon, stride_frames=stride,
-                      epochs=epochs, num_threads=1, progress=False)
+                      epochs=epochs, num_threads=1, progress=False, resident_mb=resident_mb)
     try:
         with MemoryProbe(trace) as probe:
             summary = train.run(cfg)
     finally:
         SampleSet.__init__ = original_init  # type: ignore[method-assign]
-    held = sum(
-        value.nbytes for samples in sets for track in samples.tracks.values()
-        for value in vars(track).values() if hasattr(value, "nbytes")
-    )
+    held = sum(samples.store.peak_bytes for samples in sets)
     return {**probe.result, "train_windows": summary["train_windows"], "val_windows": summary["val_windows"],
-            "held_arrays_mb": held / 2**20}
+            "held_arrays_mb": held / 2**20, "streaming": all(samples.streaming for samples in sets),
+            "track_loads": sum(samples.store.loads for samples in sets), "seconds_train": summary["seconds"]}
 
 
 def _run_child(args: list[str]) -> dict[str, Any]:
@@ -228,6 +218,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--horizon", type=int, default=16)
     parser.add_argument("--stride", type=int, default=8)
     parser.add_argument("--no-training", action="store_true")
+    parser.add_argument("--resident-mb", type=float, default=0.5,
+                        help="streaming runs: memory budget for track arrays per split (MB)")
     parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("--trace", action="store_true", help=argparse.SUPPRESS)
     args, rest = parser.parse_known_args(argv)
@@ -237,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
             result = child_extract(Path(paths[0]), Path(paths[1]), args.trace)
         else:
             result = child_train(Path(paths[0]), Path(paths[1]), args.trace, args.epochs, args.obs, args.horizon,
-                                 args.stride)
+                                 args.stride, float(paths[2]))
         print(json.dumps(result))
         return
     if rest:
@@ -264,7 +256,10 @@ def main(argv: list[str] | None = None) -> None:
             cache = Path(tmp) / f"cache_{label}.h5"
             extraction[label] = _measure(["extract", str(root), str(cache)])
             if not args.no_training:
-                training[label] = _measure(["train", str(cache), str(Path(tmp) / f"run_{label}")] + train_args)
+                for mode, budget in (("resident", 0.0), ("streaming", args.resident_mb)):
+                    run_dir = str(Path(tmp) / f"run_{label}_{mode}")
+                    training.setdefault(mode, {})[label] = _measure(["train", str(cache), run_dir, str(budget)]
+                                                                     + train_args)
     small, large = sizes
     keys = ("tracemalloc_peak_mb", "rss_growth_mb")
     extraction.update(_ratios(extraction[small], extraction[large], keys + ("loop_rss_growth_mb", "boxes")))
@@ -276,10 +271,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     report["extraction"] = extraction
     if training:
-        training.update(_ratios(training[small], training[large], keys + ("held_arrays_mb", "train_windows")))
-        training["note"] = ("grows with the number of windows by design: every train and val track is loaded "
-                            "before the first epoch (held_arrays_mb); per-batch tensors and the model are constant")
-        training["streaming"] = STREAMING_NOTE
+        for mode, runs in training.items():
+            runs.update(_ratios(runs[small], runs[large], keys + ("held_arrays_mb", "train_windows")))
+        training["resident"]["note"] = ("holds every train and val track (resident_mb 0): held_arrays_mb grows "
+                                        "with the number of windows")
+        training["streaming"]["note"] = (f"tracks stream from the cache through a store bounded to "
+                                         f"{args.resident_mb} MB per split: held_arrays_mb stays under it")
+        training["streaming"]["flat"] = bool(training["streaming"]["ratio_tracemalloc_peak_mb"] < 1.5)
         report["training"] = training
     print(json.dumps(report, indent=1, sort_keys=True))
 

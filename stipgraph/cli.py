@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
 import traceback
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import click
 
@@ -192,6 +193,19 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
                      help="Initialise from a trained run (the paper's recipe: a concat run, then the graph)."),
         click.option("--resume", is_flag=True, default=None,
                      help="Continue RUN/last.pt of an interrupted run (same options); starts afresh if none."),
+        click.option("--graph-layers", type=click.IntRange(0, 8), default=None,
+                     help="Graph-convolution layers (0: none) [default: 2]."),
+        click.option("--adjacency-norm", type=click.Choice(["row", "none"]), default=None,
+                     help="row: each row of the adjacency sums to 1; none: raw edge weights [default: row]."),
+        click.option("--features", type=click.Choice(["pedestrian_only", "with_context", "with_object_class"]),
+                     default=None, help="Node features the model sees [default: with_context]."),
+        click.option("--batch-size", type=click.IntRange(1), default=None, help="Windows per batch [default: 64]."),
+        click.option("--resident-mb", type=click.FloatRange(0), default=None,
+                     help="Hold a split's track arrays in memory when they fit in this many MB, else stream "
+                          "them from the cache within it (0: always hold) [default: 1024]."),
+        click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
+                     help="Any other training or ablation setting of TrainConfig, e.g. --set graph_type=fully_connected "
+                          "--set pedestrian_gru=false (repeatable; see docs/results.md for the switches)."),
         click.option("--trapezoid", default=None, metavar="X1,Y1,...,X4,Y4",
                      help="Location model: the image region the car covers, 4 normalised corners "
                           "[default: the bottom-centre road region]."),
@@ -219,12 +233,45 @@ def train(**options: Any) -> None:
 
         if "trapezoid" in options:
             raise InputError("--trapezoid applies to --model location only")
+        options.update(parse_overrides(options.pop("overrides", ()), TrainConfig, set(options)))
         try:
             config = TrainConfig(**options).resolved()
         except ValueError as error:
             raise InputError(str(error)) from None
         result = training.run(config)
     click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
+
+
+OVERRIDE_EXCLUDED = frozenset({"cache", "out", "resume", "progress"})
+"""TrainConfig fields `--set` may not change (they have options of their own or are not settings)."""
+
+
+def parse_overrides(items: Sequence[str], config_class: type, given: set[str]) -> dict[str, Any]:
+    """`--set NAME=VALUE` items -> config fields, each VALUE parsed as its field's default type
+    (booleans: true/false, dicts and None-default fields: JSON)."""
+    fields = {field.name: field for field in dataclasses.fields(config_class) if field.name not in OVERRIDE_EXCLUDED}
+    parsed: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in fields:
+            raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {sorted(fields)}")
+        if name in given or name in parsed:
+            raise InputError(f"--set {item!r}: {name} is given twice")
+        default = fields[name].default
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError("expected true or false")
+                value: Any = text.lower() in ("true", "1", "yes")
+            elif isinstance(default, (int, float, str)):
+                value = type(default)(text)
+            else:
+                value = json.loads(text) if text[:1] in "{[0123456789-" or text in ("null", "true", "false") else text
+        except ValueError as error:
+            raise InputError(f"--set {item!r}: {error}") from None
+        parsed[name] = value
+    return parsed
 
 
 def _train_location(options: dict[str, Any]) -> dict[str, Any]:
@@ -234,8 +281,13 @@ def _train_location(options: dict[str, Any]) -> dict[str, Any]:
     for name in ("protocol", "subset"):
         if click.get_current_context().get_parameter_source(name) != click.core.ParameterSource.DEFAULT:
             raise InputError(f"--{name} does not apply to --model location (it has its own protocol)")
-    fields = {key: options[key] for key in ("cache", "out", "obs_frames", "horizon_frames", "stride_frames",
-                                            "epochs", "seed") if key in options}
+    used = ("cache", "out", "obs_frames", "horizon_frames", "stride_frames", "epochs", "seed")
+    ignored = sorted(key for key, value in options.items()
+                     if key not in (*used, "model", "protocol", "subset", "trapezoid") and value not in ((), None))
+    if ignored:
+        option = "set" if ignored[0] == "overrides" else ignored[0].replace("_", "-")
+        raise InputError(f"--{option} does not apply to --model location")
+    fields = {key: options[key] for key in used if key in options}
     if "trapezoid" in options:
         try:
             fields["trapezoid"] = parse_trapezoid(options["trapezoid"])
@@ -264,6 +316,8 @@ def _run_protocol(run_dir: Path) -> str | None:
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the metrics here.")
 @click.option("--reliability", "reliability_out", type=click.Path(path_type=Path), default=None,
               help="Write a reliability diagram (before/after temperature scaling fitted on val) as PNG.")
+@click.option("--resident-mb", type=click.FloatRange(0), default=None,
+              help="Memory budget for track arrays; larger splits stream from the cache [default: 1024].")
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""

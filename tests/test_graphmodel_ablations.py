@@ -14,6 +14,7 @@ from stipgraph.graphmodel.config import AUX_NAMES, ModelConfig, TrainConfig, aux
 from stipgraph.graphmodel.model import (
     CONTRACT_KEYS,
     GraphIntentModel,
+    box_motion,
     boxes_from_spatial,
     build_adjacency,
     build_full_adjacency,
@@ -87,7 +88,7 @@ SWITCHES = [
     dict(temporal=False), dict(temporal=False, temporal_pool="mean"), dict(pedestrian_gru=False),
     dict(context_gru=True), dict(features="pedestrian_only"), dict(features="with_object_class"), dict(model="concat"),
     dict(model="concat", temporal=False), dict(features="pedestrian_only", temporal=False),
-    dict(future_head="switching"), dict(model="concat", future_head="switching"),
+    dict(future_head="switching"), dict(model="concat", future_head="switching"), dict(box_motion=True),
 ]
 
 
@@ -350,3 +351,22 @@ def test_switching_head_continues_the_observed_state():
     torch.testing.assert_close(short, out["future_logits"][:, :3])
     with pytest.raises(ValueError):
         config(future_head="switching", temporal=False)
+
+
+def test_box_motion_measures_the_approach_to_the_centre_line():
+    width, height, frames = 1000.0, 500.0, 20
+    x = np.linspace(100.0, 290.0, frames)  # left of the centre, moving right by 10 px a frame
+    boxes = np.stack([x, np.full(frames, 100.0), x + 20.0, np.full(frames, 200.0)], axis=1)
+    context_spatial = torch.as_tensor(context_spatial_vectors(boxes, width, height))[None]  # (1, T, 8)
+    motion = box_motion(context_spatial, lags=(1, 5))
+    assert motion.shape == (1, frames, 4 + 4 * 2)
+    offset = (x + 10.0) / width - 0.5
+    np.testing.assert_allclose(motion[0, :, 0].numpy(), offset, atol=1e-5)
+    np.testing.assert_allclose(motion[0, :, 3].numpy(), np.log(0.2), atol=1e-5)  # log height fraction
+    speed = 10.0 / width * 30.0  # image widths per second at 30 fps
+    np.testing.assert_allclose(motion[0, 5:, 4].numpy(), speed, rtol=1e-3)  # lag 1: x offset change
+    np.testing.assert_allclose(motion[0, 5:, 6].numpy(), -speed, rtol=1e-3)  # approaching: distance shrinks
+    np.testing.assert_allclose(motion[0, 5:, 8].numpy(), speed, rtol=1e-3)  # lag 5
+    assert motion[0, 0, 4:].abs().max() == 0  # the first frame has no history
+    model = model_of(box_motion=True)
+    assert model.embed_pedestrian[0].in_features == 6 + 4 + 4 * 3

@@ -92,7 +92,7 @@ def test_batch_matches_the_cache(tiny_cache):
     batch = samples.batch([i, 0])
     assert set(INPUT_KEYS) | set(TARGET_KEYS) <= set(batch)
     n = samples.max_objects
-    assert largest == max(t.max_objects for t in samples.tracks.values()) <= n_max
+    assert largest == max(t.max_objects for t in samples.store.scan()) <= n_max
     assert n == n_max
     assert batch["pedestrian"].shape == (2, obs, dims[0])
     assert batch["context"].shape == (2, obs, dims[1])
@@ -145,7 +145,7 @@ def test_feature_stats_cover_loaded_tracks(tiny_cache):
         windows = all_windows(cache, "paper")
         samples = SampleSet(cache, windows, "paper")
     stats = samples.feature_stats()
-    pedestrian = np.concatenate([t.pedestrian for t in samples.tracks.values()])
+    pedestrian = np.concatenate([t.pedestrian for t in samples.store.scan()])
     np.testing.assert_allclose(stats["pedestrian"][0], pedestrian.mean(axis=0), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(stats["pedestrian"][1], pedestrian.std(axis=0), rtol=1e-4, atol=1e-5)
     assert set(stats) == {"pedestrian", "context", "objects", "spatial", "context_spatial"}
@@ -172,3 +172,21 @@ def test_binarise_behaviour():
 def test_context_spatial_vector_is_pedestrian_vs_image():
     out = context_spatial_vectors(np.array([[100.0, 50.0, 300.0, 250.0]]), 1000, 500)
     np.testing.assert_allclose(out[0], [-0.1, -0.1, 0.7, 0.5, 0.3, 0.2, 1.0, 1.0], atol=1e-6)
+
+
+def test_batch_carries_object_classes(tiny_cache):
+    with open_cache(tiny_cache) as cache:
+        windows = all_windows(cache, "paper")
+        samples = SampleSet(cache, windows, "paper")
+        window = windows[0]
+        arrays = cache.load_track(window.video, window.track)
+        assert samples.n_object_classes == len(cache.attrs["object_classes"]) > 0
+    batch = samples.batch([0])
+    assert batch["object_class"].dtype == torch.int64
+    assert batch["object_class"].shape == batch["object_mask"].shape
+    offsets = arrays.object_offsets
+    for t in range(window.obs):
+        rows = slice(offsets[window.start + t], offsets[window.start + t + 1])
+        count = rows.stop - rows.start
+        np.testing.assert_array_equal(batch["object_class"][0, t, :count].numpy(), arrays.object_class[rows])
+        assert torch.all(batch["object_class"][0, t, count:] == 0)

@@ -48,7 +48,7 @@ def window_boxes(samples) -> np.ndarray:
     """Image-normalised pedestrian boxes (W, T, 4) x1, y1, x2, y2 of every window's observed frames."""
     rows = []
     for window in samples.windows:
-        spatial = samples.tracks[(window.video, window.track)].context_spatial[window.start : window.stop]  # (T, 8)
+        spatial = samples.track(window).context_spatial[window.start : window.stop]  # (T, 8)
         rows.append(np.array([0.0, 0.0, 1.0, 1.0]) - spatial[:, :4].astype(np.float64))
     return np.stack(rows) if rows else np.zeros((0, 1, 4))
 
@@ -190,7 +190,8 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
             if not windows:
                 raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
                                  f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
-            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache))
+            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache),
+                                    resident_mb=cfg.resident_mb)
     train_set, val_set = sets["train"], sets["val"]
     rows, offsets = design_matrix(cfg.model, train_set, cfg.protocol, cfg.horizon_frames)
     targets = row_targets(train_set, cfg.protocol, len(offsets))

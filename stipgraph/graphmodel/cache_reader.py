@@ -414,6 +414,17 @@ class FeatureCache:
         }
         return TrackArrays(labels=labels, **arrays)
 
+    def track_nbytes(self, video: str, track: str) -> int:
+        """Bytes of one track's arrays as stored (from HDF5 metadata; nothing is read or checked)."""
+        group = self._track_group(video, track)
+        names = list(TRACK_ARRAYS) + [name for name in read_digests(group, self.path, video_record(video, track))
+                                      if name.startswith("labels/")]
+        try:
+            return int(sum(group[name].size * group[name].dtype.itemsize for name in names if name in group))
+        except HDF5_ERRORS as error:
+            raise InputError(f"unreadable array metadata ({_reason(error)}); re-extract the cache", self.path,
+                             video_record(video, track)) from None
+
     def load_context(self, video: str) -> np.ndarray:
         """Context node features of every frame of one video, (n_frames, Dc) float32, checked."""
         group = self._video_group(video)

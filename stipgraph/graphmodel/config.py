@@ -66,7 +66,7 @@ def _check_choice(name: str, value: Any, choices: tuple) -> None:
 ARCHITECTURE_FIELDS = (
     "model", "hidden_size", "edge_dim", "graph_layers", "shared_graph_weights", "adjacency_norm", "graph_type",
     "fully_connected_edges", "temporal", "temporal_pool", "pedestrian_gru", "context_gru", "features", "dropout",
-    "cnn_layers", "cnn_kernel", "future_head",
+    "cnn_layers", "cnn_kernel", "future_head", "box_motion", "node_dropout", "input_noise",
 )
 """Fields `TrainConfig` and `ModelConfig` share; `ModelConfig.from_train` copies them."""
 
@@ -76,7 +76,9 @@ class ModelConfig:
     """Everything `model.build_model` needs to rebuild a network from a checkpoint.
 
     The switches are the paper's ablations (Table: graph design; Table: features), all of one
-    `GraphIntentModel`: `graph_layers` 0..3, `shared_graph_weights`, `graph_type` (star, or
+    `GraphIntentModel`: `graph_layers` 0..3 (0: no convolution, the pedestrian and context rows
+    of X are read out as they are, so objects and edges take no part and are not built),
+    `shared_graph_weights`, `graph_type` (star, or
     fully connected: every pair of real nodes joined; `fully_connected_edges` learned = the star's
     edge function sigmoid(ReLU(P[x_i, s_ij]) . ReLU(Q x_j)) applied to every ordered pair of
     non-pedestrian nodes and symmetrised, s_ij the spatial vector of node j's box against node
@@ -119,6 +121,9 @@ class ModelConfig:
     cnn_layers: int = 3  # cnn1d: dilated convolutions (dilation 1, 2, 4, ...)
     cnn_kernel: int = 3  # cnn1d: kernel size in frames
     future_head: str = "gru"  # gru: one logit per prediction-GRU step; switching: see below
+    box_motion: bool = False  # True: derived box motion (model.box_motion) joins the pedestrian input
+    node_dropout: float = 0.0  # training only: each object node of a window is dropped with this probability
+    input_noise: float = 0.0  # training only: std of Gaussian noise on the standardised inputs
 
     def __post_init__(self) -> None:
         _check_choice("model", self.model, NEURAL_MODELS)
@@ -136,6 +141,8 @@ class ModelConfig:
         _check_choice("future_head", self.future_head, FUTURE_HEADS)
         if self.future_head == "switching" and (self.model not in ("graph", "concat") or not self.temporal):
             raise ValueError("future_head switching needs model graph or concat with temporal on")
+        if not 0.0 <= self.node_dropout < 1.0 or self.input_noise < 0 or not 0.0 <= self.dropout < 1.0:
+            raise ValueError("node_dropout and dropout must be in [0, 1), input_noise >= 0")
         if self.cnn_layers < 1 or self.cnn_kernel < 1:
             raise ValueError("cnn_layers and cnn_kernel must be positive")
 
@@ -214,6 +221,9 @@ class TrainConfig:
     cnn_layers: int = 3
     cnn_kernel: int = 3
     future_head: str = "gru"
+    box_motion: bool = False
+    node_dropout: float = 0.0
+    input_noise: float = 0.0
     init: Path | None = None  # a trained (concat) run directory or model.pt: `model.initialise_from`
     aux_weight: float = 0.2  # total weight of the auxiliary behaviour losses
     aux_weights: dict[str, float] | None = None  # relative weight per AUX_NAMES name; see aux_loss_weights
@@ -223,6 +233,7 @@ class TrainConfig:
     lr_schedule: str = "cosine"  # cosine | plateau | none
     min_lr: float = 0.0
     resume: bool = False  # continue RUN/last.pt
+    resident_mb: float = 1024.0  # hold a split's tracks when they fit, else stream them (samples.SampleSet)
     device: str = "cpu"
     num_threads: int = 2
     progress: bool = True
@@ -241,6 +252,8 @@ class TrainConfig:
                             ("epochs", self.epochs), ("batch_size", self.batch_size)):
             if value < 1:
                 raise ValueError(f"{name} must be positive, not {value}")
+        if self.resident_mb < 0:
+            raise ValueError(f"resident_mb must be >= 0 (0: no limit), not {self.resident_mb}")
         if self.adjacency_norm not in ADJACENCY_NORMS:
             raise ValueError(f"adjacency_norm must be one of {ADJACENCY_NORMS}, not {self.adjacency_norm!r}")
         if not 0 <= self.graph_layers <= 8:
@@ -274,6 +287,7 @@ class EvalConfig:
     stride_frames: int | None = None  # None: the run's (paper windows)
     json_out: Path | None = None
     reliability_out: Path | None = None  # reliability diagram PNG, before/after calibration
+    resident_mb: float = 1024.0  # see TrainConfig
     batch_size: int = 256
     device: str = "cpu"
     num_threads: int = 2

@@ -381,7 +381,8 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
         if not windows:
             raise InputError(f"no {protocol} windows (obs {obs_frames}, horizon {horizon}, subset {subset}) "
                              f"in split {cfg.split!r}", path=cfg.cache)
-        samples = SampleSet(cache, windows, protocol, max_objects=cache_max_objects(cache))
+        samples = SampleSet(cache, windows, protocol, max_objects=cache_max_objects(cache),
+                            resident_mb=cfg.resident_mb)
         logits = predict(samples, horizon)
         calibration = _current_calibration(run_dir, fingerprint)
         if calibration is None:
@@ -393,7 +394,8 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
                 val_windows = split_windows(cache, "val", run_protocol, obs_frames, model_horizon, run_subset,
                                             run_stride)
                 if val_windows:
-                    val_set = SampleSet(cache, val_windows, run_protocol, max_objects=cache_max_objects(cache))
+                    val_set = SampleSet(cache, val_windows, run_protocol, max_objects=cache_max_objects(cache),
+                                        resident_mb=cfg.resident_mb)
                     calibration = fit_run_calibration(predict, val_set, run_protocol, run_subset, model_horizon,
                                                       fingerprint)
             if calibration is not None:

@@ -30,6 +30,10 @@ SWITCH_BIAS = -4.0
 """Initial hazard logit of the switching head: about 2% of starting or stopping per frame."""
 SWITCH_EPSILON = 1e-5
 """Switching probabilities are clipped to [eps, 1 - eps] before they become logits."""
+BOX_MOTION_LAGS = (1, 5, 15)
+"""Frame lags of `box_motion`'s backward differences."""
+BOX_MOTION_FPS = 30.0
+"""Frames per second `box_motion` assumes when it turns per-frame changes into per-second ones."""
 UNION_EXTRA = 17
 """Concat's union node beyond the 2H pooled object states: masked mean and max of the 8-d
 spatial vectors, and the fraction of object slots filled."""
@@ -130,6 +134,27 @@ def switching_logits(now_logit: torch.Tensor, hazard_logits: torch.Tensor) -> to
     return torch.log(prob) - torch.log1p(-prob)
 
 
+def box_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = BOX_MOTION_LAGS) -> torch.Tensor:
+    """Motion of the pedestrian's box against the image centre line, (B, T, 8) -> (B, T, 4 + 4 * len(lags)).
+
+    From the raw `context_spatial` (so in any feature mode): the box's centre offset from the
+    image centre (x, y), log width and log height, then per lag L the per-second change (at
+    30 frames per second) over the last L frames of the x offset, of the log height, of the
+    distance |x offset| (negative: approaching the centre line, where the car drives) and of
+    the y offset. Frames before the window's first repeat it (zero motion).
+    """
+    image = torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=context_spatial.dtype, device=context_spatial.device)
+    box = image - context_spatial[..., :4]  # (B, T, 4)
+    offset = (box[..., :2] + box[..., 2:]) / 2 - 0.5  # (B, T, 2)
+    size = (box[..., 2:] - box[..., :2]).clamp(min=1e-3).log()  # (B, T, 2)
+    tracked = torch.stack([offset[..., 0], size[..., 1], offset[..., 0].abs(), offset[..., 1]], dim=-1)  # (B, T, 4)
+    columns = [offset, size]
+    for lag in lags:
+        earlier = torch.cat([tracked[:, :1].expand(-1, min(lag, tracked.shape[1]), -1), tracked[:, :-lag]], dim=1)
+        columns.append((tracked - earlier[:, : tracked.shape[1]]) * (BOX_MOTION_FPS / lag))
+    return torch.cat(columns, dim=-1)
+
+
 def check_horizon(config: ModelConfig, horizon_frames: int | None) -> int:
     """The number of future steps to produce: the configured K, or a prefix of it."""
     horizon = config.horizon_frames if horizon_frames is None else horizon_frames
@@ -186,7 +211,8 @@ class GraphIntentModel(StandardisedModel):
         self.uses_context = config.features != "pedestrian_only"  # a context node
         self.has_edges = self.has_graph and self.uses_context and config.graph_layers > 0
         self.uses_objects = self.uses_context and (self.has_edges or config.model == "concat" or config.context_gru)
-        self.embed_pedestrian = nn.Sequential(nn.Linear(config.pedestrian_dim, hidden), nn.ReLU())
+        motion = 4 + 4 * len(BOX_MOTION_LAGS) if config.box_motion else 0
+        self.embed_pedestrian = nn.Sequential(nn.Linear(config.pedestrian_dim + motion, hidden), nn.ReLU())
         if self.uses_context:
             self.embed_context = nn.Sequential(nn.Linear(config.context_dim, hidden), nn.ReLU())
         if self.uses_objects:
@@ -225,6 +251,12 @@ class GraphIntentModel(StandardisedModel):
             self.embed_union = nn.Sequential(nn.Linear(2 * hidden + UNION_EXTRA, hidden), nn.ReLU())
         if config.context_gru:
             self.extra_context_gru = nn.GRU(hidden, hidden, batch_first=True)
+
+    def _noisy(self, values: torch.Tensor) -> torch.Tensor:
+        """Standardised inputs plus N(0, input_noise^2) while training (a regulariser); unchanged in eval."""
+        if not self.training or self.config.input_noise <= 0:
+            return values
+        return values + self.config.input_noise * torch.randn_like(values)
 
     def _graph_weight(self, layer: int) -> torch.Tensor:
         return self.graph_weights[0 if self.config.shared_graph_weights else layer]
@@ -272,18 +304,23 @@ class GraphIntentModel(StandardisedModel):
         """
         config = self.config
         horizon = check_horizon(config, horizon_frames)
-        pedestrian_state = self._temporal("pedestrian_gru", self.embed_pedestrian(
-            self._standardise("pedestrian", pedestrian)))  # (B, T, H)
+        pedestrian = self._noisy(self._standardise("pedestrian", pedestrian))  # (B, T, Dp)
+        if config.box_motion:
+            pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
+        pedestrian_state = self._temporal("pedestrian_gru", self.embed_pedestrian(pedestrian))  # (B, T, H)
         out: dict[str, torch.Tensor] = {}
         nodes = [pedestrian_state.unsqueeze(2)]  # node rows of X: (B, T, 1, H) each, objects (B, T, N, H)
         adjacency = None
         if self.uses_context:
-            context_input = self.embed_context(self._standardise("context", context))  # (B, T, H)
+            context_input = self.embed_context(self._noisy(self._standardise("context", context)))  # (B, T, H)
         if self.uses_objects:
             mask = object_mask.bool()
+            if self.training and config.node_dropout > 0:  # drop whole object nodes of whole windows
+                keep = torch.rand(mask.shape[0], 1, mask.shape[2], device=mask.device) >= config.node_dropout
+                mask = mask & keep  # (B, T, N)
             mask_f = mask.unsqueeze(-1).to(objects.dtype)  # (B, T, N, 1)
             std_spatial = self._standardise("spatial", spatial) * mask_f  # (B, T, N, 8)
-            object_state = self.embed_object(self._standardise("objects", objects))  # (B, T, N, H)
+            object_state = self.embed_object(self._noisy(self._standardise("objects", objects)))  # (B, T, N, H)
             if config.features == "with_object_class":
                 if object_class is None:
                     raise ValueError("features with_object_class needs the object_class input")

@@ -1,13 +1,15 @@
 """A feature cache and protocol windows -> batched model inputs and (separately) targets.
 
-Each track a window needs is read once from the cache and held in memory (objects stay ragged);
-a batch gathers the observed frames of its windows and pads objects to N, the largest object
+Each track a window needs is read from the cache and held in memory (objects stay ragged), all of
+a split at once when it fits the memory budget, else through a bounded store; a batch gathers the observed frames of its windows and pads objects to N, the largest object
 count of any frame of the loaded tracks. Inputs come only from feature arrays and boxes: no
 label, track kind or per-track attribute ever enters an input tensor.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Iterator, Sequence
 
@@ -93,11 +95,136 @@ def load_track_samples(cache, video: str, track: str, context: np.ndarray) -> Tr
     )
 
 
+RESIDENT_MB = 1024.0
+"""Default memory budget for track arrays: a split whose tracks fit is held whole; a larger one
+streams from the cache through a bounded least-recently-used store."""
+
+
 def _mean_std(rows: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
     data = np.concatenate([r.reshape(-1, dim) for r in rows], axis=0).astype(np.float64) if rows else np.zeros((0, dim))
     if len(data) == 0:
         return np.zeros(dim, np.float32), np.ones(dim, np.float32)
     return data.mean(axis=0).astype(np.float32), data.std(axis=0).astype(np.float32)
+
+
+class RunningStats:
+    """Per-column mean and population std over rows seen in chunks (Chan et al.'s pairwise update),
+    so statistics over a whole split need only one track in memory at a time."""
+
+    def __init__(self, dim: int):
+        self.count = 0
+        self.mean = np.zeros(dim, np.float64)
+        self.m2 = np.zeros(dim, np.float64)
+
+    def add(self, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, dtype=np.float64).reshape(-1, len(self.mean))
+        if not len(rows):
+            return
+        n, mean = len(rows), rows.mean(axis=0)
+        m2 = ((rows - mean) ** 2).sum(axis=0)
+        total = self.count + n
+        delta = mean - self.mean
+        self.mean = self.mean + delta * (n / total)
+        self.m2 = self.m2 + m2 + delta**2 * (self.count * n / total)
+        self.count = total
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.count == 0:
+            return np.zeros(len(self.mean), np.float32), np.ones(len(self.mean), np.float32)
+        return self.mean.astype(np.float32), np.sqrt(self.m2 / self.count).astype(np.float32)
+
+
+STAT_GROUPS = ("pedestrian", "context", "objects", "spatial", "context_spatial")
+
+
+def _track_nbytes(track: TrackSamples) -> int:
+    return sum(getattr(track, field.name).nbytes for field in dataclasses.fields(TrackSamples))
+
+
+class TrackStore:
+    """Tracks by (video, track): all resident, or streamed from the cache file through an LRU
+    bounded to `budget_bytes` (the store then opens its own read handle and keeps it).
+    `loads` counts track reads and `peak_bytes` the most track bytes held at once."""
+
+    def __init__(self, cache, keys: Sequence[tuple[str, str]], budget_bytes: float | None):
+        self.keys = list(dict.fromkeys(keys))
+        self.path = cache.path
+        self.sizes = {key: cache.track_nbytes(*key) for key in self.keys} if budget_bytes else {}
+        stored = sum(self.sizes.values())
+        self.streaming = bool(budget_bytes) and stored > budget_bytes
+        self.budget = float(budget_bytes or 0)
+        self.stored_bytes = stored
+        self._tracks: OrderedDict[tuple[str, str], TrackSamples] = OrderedDict()
+        self._held = 0
+        self._contexts: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._cache = None
+        self.loads = 0
+        if not self.streaming:
+            for video, track in self.keys:
+                self._tracks[(video, track)] = self._read(cache, video, track)
+        self.peak_bytes = self.held_bytes
+
+    def _context(self, cache, video: str) -> np.ndarray:
+        if video not in self._contexts:
+            self._contexts[video] = np.asarray(cache.load_context(video))
+            while len(self._contexts) > CONTEXT_VIDEOS:
+                self._contexts.popitem(last=False)
+        self._contexts.move_to_end(video)
+        return self._contexts[video]
+
+    def _read(self, cache, video: str, track: str) -> TrackSamples:
+        self.loads += 1
+        return load_track_samples(cache, video, track, self._context(cache, video))
+
+    def _handle(self):
+        if self._cache is None:
+            from stipgraph.graphmodel.cache_reader import open_cache
+
+            self._cache = open_cache(self.path)
+        return self._cache
+
+    def get(self, key: tuple[str, str]) -> TrackSamples:
+        """The samples of one track, read (and checked) from the cache if not resident."""
+        found = self._tracks.get(key)
+        if found is not None:
+            if self.streaming:
+                self._tracks.move_to_end(key)
+            return found
+        if not self.streaming:
+            raise KeyError(key)
+        track = self._read(self._handle(), *key)
+        size = _track_nbytes(track)
+        while self._tracks and self._held + size > self.budget:
+            self._held -= _track_nbytes(self._tracks.popitem(last=False)[1])
+        self._tracks[key] = track
+        self._held += size
+        self.peak_bytes = max(self.peak_bytes, self._held)
+        return track
+
+    def scan(self) -> Iterator[TrackSamples]:
+        """Every track once, in key order, without filling the store beyond its bound."""
+        if not self.streaming:
+            yield from self._tracks.values()
+            return
+        cache = self._handle()
+        for key in self.keys:
+            yield self._tracks[key] if key in self._tracks else self._read(cache, *key)
+
+    @property
+    def held_bytes(self) -> int:
+        """Bytes of track arrays resident now."""
+        return self._held if self.streaming else sum(_track_nbytes(t) for t in self._tracks.values())
+
+    def close(self) -> None:
+        if self._cache is not None:
+            self._cache.close()
+            self._cache = None
+
+
+MEMORY_PER_STORED_BYTE = 1.5
+"""Upper estimate of a loaded track's bytes per stored byte (context rows and int64 offsets added)."""
+CONTEXT_VIDEOS = 4
+"""Videos whose context rows a streaming store keeps (windows are visited video by video)."""
 
 
 class SampleSet:
@@ -106,50 +233,65 @@ class SampleSet:
     protocol 'paper': future targets are the per-frame crossing labels of the K frames after
     the observation; 'benchmark': one target per window, its label (K = 1). Observed-frame
     targets are per-frame `cross` where known, masked elsewhere (bystanders).
+    `n_object_classes` is the length of the cache's `object_classes` (what `object_class` indexes).
+
+    Tracks whose stored arrays fit in `resident_mb` megabytes (None or 0: no limit) are held in
+    memory; otherwise they stream from the cache file through a store bounded to that budget, the
+    feature statistics come from one streaming pass, and a shuffled epoch visits tracks in a
+    random order, windows shuffled within chunks of tracks that fill half the budget, so each
+    track is read about once per epoch. Memory then stays bounded whatever the split's size.
     """
 
-    def __init__(self, cache, windows: Sequence[Window], protocol: str, max_objects: int | None = None):
+    def __init__(self, cache, windows: Sequence[Window], protocol: str, max_objects: int | None = None,
+                 resident_mb: float | None = RESIDENT_MB):
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {PROTOCOLS}, not {protocol!r}")
         self.protocol = protocol
         self.windows = list(windows)
-        self.tracks: dict[tuple[str, str], TrackSamples] = {}
-        contexts: dict[str, np.ndarray] = {}
+        keys = [(window.video, window.track) for window in self.windows]
+        self.store = TrackStore(cache, keys, None if not resident_mb else resident_mb * 1e6)
+        self.n_object_classes = len(cache.attrs.get("object_classes") or ())
+        lengths = {(row["video"], row["track"]): int(row["n_frames"]) for row in cache.index}
         for window in self.windows:
-            key = (window.video, window.track)
-            if key in self.tracks:
-                continue
-            if window.video not in contexts:
-                contexts[window.video] = np.asarray(cache.load_context(window.video))
-            self.tracks[key] = load_track_samples(cache, window.video, window.track, contexts[window.video])
-        for window in self.windows:
-            length = len(self.tracks[(window.video, window.track)].pedestrian)
+            length = lengths[(window.video, window.track)]
             needed = window.stop + (window.horizon if protocol == "paper" else 0)
             if needed > length:
                 raise ValueError(f"window {window} runs past its track ({length} boxes)")
-        self.n_object_classes = len(cache.attrs.get("object_classes") or ())
-        largest = max((t.max_objects for t in self.tracks.values()), default=0)
+        self.dims = {"pedestrian": cache.pedestrian_dim, "context": cache.context_dim, "objects": cache.object_dim}
+        dims = {name: 8 if "spatial" in name else self.dims[name] for name in STAT_GROUPS}
+        largest = 0
+        if self.streaming:
+            stats = {name: RunningStats(dims[name]) for name in STAT_GROUPS}
+            for track in self.store.scan():
+                largest = max(largest, track.max_objects)
+                for name in STAT_GROUPS:
+                    stats[name].add(getattr(track, name))
+            self._stats = {name: stats[name].result() for name in STAT_GROUPS}
+        else:
+            tracks = list(self.store.scan())
+            largest = max((track.max_objects for track in tracks), default=0)
+            self._stats = {name: _mean_std([getattr(t, name) for t in tracks], dims[name]) for name in STAT_GROUPS}
         self.max_objects = max(largest, 1) if max_objects is None else max(max_objects, largest, 1)
-        first = next(iter(self.tracks.values()), None)
-        self.dims = {} if first is None else {
-            "pedestrian": first.pedestrian.shape[1],
-            "context": first.context.shape[1],
-            "objects": first.objects.shape[1],
-        }
+
+    @property
+    def streaming(self) -> bool:
+        """True when tracks stream from the cache rather than being held whole."""
+        return self.store.streaming
+
+    def track(self, window: Window) -> TrackSamples:
+        """The samples of the track a window lies on (read from the cache when streaming)."""
+        return self.store.get((window.video, window.track))
+
+    def close(self) -> None:
+        """Close the cache handle a streaming set holds (a resident set holds none)."""
+        self.store.close()
 
     def __len__(self) -> int:
         return len(self.windows)
 
     def feature_stats(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Per-feature mean and std over every frame (objects: every object row) of the loaded tracks."""
-        tracks = list(self.tracks.values())
-        return {
-            "pedestrian": _mean_std([t.pedestrian for t in tracks], self.dims["pedestrian"]),
-            "context": _mean_std([t.context for t in tracks], self.dims["context"]),
-            "objects": _mean_std([t.objects for t in tracks], self.dims["objects"]),
-            "spatial": _mean_std([t.spatial for t in tracks], 8),
-            "context_spatial": _mean_std([t.context_spatial for t in tracks], 8),
-        }
+        """Per-feature mean and std over every frame (objects: every object row) of the split's tracks."""
+        return {name: (mean.copy(), std.copy()) for name, (mean, std) in self._stats.items()}
 
     def future_targets(self) -> np.ndarray:
         """All future targets (W, K) int64."""
@@ -157,13 +299,13 @@ class SampleSet:
 
     def observed_targets(self) -> tuple[np.ndarray, np.ndarray]:
         """Observed crossing targets (W, T) and their known mask."""
-        cross = np.stack([self.tracks[(w.video, w.track)].cross[w.start : w.stop] for w in self.windows])
+        cross = np.stack([self.track(w).cross[w.start : w.stop] for w in self.windows])
         return np.clip(cross, 0, 1).astype(np.int64), cross >= 0
 
-    def _future(self, window: Window) -> np.ndarray:
+    def _future(self, window: Window, track: TrackSamples | None = None) -> np.ndarray:
         if self.protocol == "benchmark":
             return np.array([window.label], dtype=np.int64)
-        track = self.tracks[(window.video, window.track)]
+        track = self.track(window) if track is None else track
         return track.cross[window.stop : window.stop + window.horizon].astype(np.int64)
 
     def batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
@@ -180,9 +322,10 @@ class SampleSet:
         spatial = np.zeros((batch, frames, n_objects, 8), np.float32)
         mask = np.zeros((batch, frames, n_objects), bool)
         object_class = np.zeros((batch, frames, n_objects), np.int64)
-        pedestrian, context, context_spatial, observed, aux = [], [], [], [], []
+        pedestrian, context, context_spatial, observed, aux, future = [], [], [], [], [], []
         for b, window in enumerate(windows):
-            track = self.tracks[(window.video, window.track)]
+            track = self.track(window)
+            future.append(self._future(window, track))
             span = slice(window.start, window.stop)
             pedestrian.append(track.pedestrian[span])
             context.append(track.context[span])
@@ -208,7 +351,7 @@ class SampleSet:
             "object_mask": torch.from_numpy(mask),  # (B, T, N)
             "context_spatial": torch.from_numpy(np.stack(context_spatial)),  # (B, T, 8)
             "object_class": torch.from_numpy(object_class),  # (B, T, N)
-            "future": torch.from_numpy(np.stack([self._future(w) for w in windows]).astype(np.float32)),  # (B, K)
+            "future": torch.from_numpy(np.stack(future).astype(np.float32)),  # (B, K)
             "observed": torch.from_numpy(np.clip(observed, 0, 1).astype(np.float32)),  # (B, T)
             "observed_mask": torch.from_numpy(observed >= 0),  # (B, T)
             "aux": torch.from_numpy(np.clip(aux, 0, 1).astype(np.float32)),  # (B, T, n_aux)
@@ -221,9 +364,36 @@ class SampleSet:
     def batches(
         self, batch_size: int, shuffle: bool = False, rng: np.random.Generator | None = None
     ) -> Iterator[dict[str, torch.Tensor]]:
-        """Consecutive batches over all windows; shuffled with `rng` when asked."""
+        """Consecutive batches over all windows; shuffled with `rng` when asked (streaming: by chunks of videos)."""
         order = np.arange(len(self.windows))
         if shuffle:
-            (rng or np.random.default_rng(0)).shuffle(order)
+            rng = rng or np.random.default_rng(0)
+            if self.streaming:
+                order = self._chunked_order(rng)
+            else:
+                rng.shuffle(order)
         for begin in range(0, len(order), batch_size):
             yield self.batch(order[begin : begin + batch_size])
+
+    def _chunked_order(self, rng: np.random.Generator) -> np.ndarray:
+        """Window indices: tracks in random order, grouped into chunks that fill at most half the
+        store's budget (a larger track alone), windows shuffled within each chunk, so a chunk and
+        the next one, which a batch may straddle, stay resident together."""
+        by_track: dict[tuple[str, str], list[int]] = {}
+        for index, window in enumerate(self.windows):
+            by_track.setdefault((window.video, window.track), []).append(index)
+        tracks = list(by_track)
+        order: list[int] = []
+        chunk: list[int] = []
+        filled = 0.0
+        for position in rng.permutation(len(tracks)):
+            key = tracks[position]
+            size = MEMORY_PER_STORED_BYTE * self.store.sizes.get(key, 0)
+            if chunk and filled + size > self.store.budget / 2:
+                order.extend(rng.permutation(np.asarray(chunk)).tolist())
+                chunk, filled = [], 0.0
+            chunk.extend(by_track[key])
+            filled += size
+        if chunk:
+            order.extend(rng.permutation(np.asarray(chunk)).tolist())
+        return np.asarray(order, dtype=np.int64)

@@ -339,7 +339,8 @@ def _load_sets(cfg: TrainConfig) -> tuple[SampleSet, SampleSet, dict[str, Any], 
             if not windows:
                 raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
                                  f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
-            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache))
+            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache),
+                                    resident_mb=getattr(cfg, "resident_mb", None))
     return sets["train"], sets["val"], identity, fps
 
 
