@@ -11,7 +11,7 @@ DEMO_ARCHIVE = "jaad_demo.tar.gz"
 
 
 def unpack_demo_dataset(out: Path) -> Path:
-    """Unpack the bundled JAAD subset (115 videos of the default train/val split) under `out`."""
+    """Unpack the bundled JAAD annotations (the 206 videos of the default train and val splits) under `out`."""
     root = Path(out) / "jaad_demo"
     if (root / "split_ids" / "default" / "train.txt").exists():
         return root
