@@ -1,9 +1,10 @@
 """JAAD annotations -> geometry cache -> one training run per protocol -> val metrics as JSON and Markdown.
 
 Runs the same `stipgraph` commands the README shows, one after another, and collects the
-val figures so the README's table can be regenerated with one command:
+val figures so the README's table and docs/results.md can be regenerated with one command each:
 
     .venv/bin/python benchmarks/jaad_val.py --root ../shared/data/jaad --out out/jaad_val
+    .venv/bin/python benchmarks/jaad_val.py --root ../shared/data/jaad --out out/jaad_val --suite all --keep
 """
 
 from __future__ import annotations
@@ -15,12 +16,45 @@ import sys
 import time
 from pathlib import Path
 
-RUNS = {
+PROTOCOL_ARGS = {
     "paper_h30": ["--protocol", "paper", "--horizon", "30"],
     "paper_h90": ["--protocol", "paper", "--horizon", "90"],
     "benchmark_beh": ["--protocol", "benchmark", "--subset", "beh"],
     "benchmark_all": ["--protocol", "benchmark", "--subset", "all"],
 }
+BASELINES = ("concat", "gru_boxes", "cnn1d", "constant_velocity", "boosted", "boosted_switching")
+ABLATIONS = {
+    "layers0": ["--graph-layers", "0"],
+    "layers1": ["--graph-layers", "1"],
+    "layers3": ["--graph-layers", "3"],
+    "separate_weights": ["--set", "shared_graph_weights=false"],
+    "adjacency_none": ["--adjacency-norm", "none"],
+    "fully_connected": ["--set", "graph_type=fully_connected"],
+    "no_temporal": ["--set", "temporal=false"],
+    "no_pedestrian_gru": ["--set", "pedestrian_gru=false"],
+    "context_gru": ["--set", "context_gru=true"],
+    "pedestrian_only": ["--features", "pedestrian_only"],
+    "with_object_class": ["--features", "with_object_class"],
+    "no_aux": ["--set", "aux_weight=0"],
+    "box_motion": ["--set", "box_motion=true"],
+    "switching_head": ["--set", "future_head=switching"],
+}
+RUNS: dict[str, list[str]] = dict(PROTOCOL_ARGS)
+RUNS.update({f"{protocol}_{model}": [*args, "--model", model]
+             for protocol, args in PROTOCOL_ARGS.items() if protocol != "paper_h90" for model in BASELINES})
+RUNS.update({f"paper_h90_{model}": [*PROTOCOL_ARGS["paper_h90"], "--model", model]
+             for model in ("boosted", "boosted_switching")})
+RUNS["paper_h30_graph_init_concat"] = [*PROTOCOL_ARGS["paper_h30"], "--init", "{out}/paper_h30_concat"]
+RUNS.update({f"paper_h30_{name}": [*PROTOCOL_ARGS["paper_h30"], *args] for name, args in ABLATIONS.items()})
+RUNS["location_h30"] = ["--model", "location", "--horizon", "30"]
+"""Train options of every named run; `{out}` is the output folder (the recipe run needs the concat run first)."""
+SUITES = {
+    "protocols": list(PROTOCOL_ARGS),
+    "models": [f"{protocol}_{model}" for protocol in PROTOCOL_ARGS if protocol != "paper_h90" for model in BASELINES]
+    + ["paper_h90_boosted", "paper_h90_boosted_switching", "paper_h30_graph_init_concat", "location_h30"],
+    "ablations": [f"paper_h30_{name}" for name in ABLATIONS],
+}
+SUITES["all"] = [name for suite in ("protocols", "models", "ablations") for name in SUITES[suite]]
 COLUMNS = ("samples", "accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
 
 
@@ -31,19 +65,20 @@ def stipgraph(*args: str) -> None:
     subprocess.run(command, check=True)
 
 
-def markdown(results: dict[str, dict]) -> str:
-    """One table row per run, then the onset subset where the protocol has one."""
-    head = "| run | " + " | ".join(COLUMNS) + " | onset auc |"
-    rule = "|" + "---|" * (len(COLUMNS) + 2)
+def markdown(results: dict[str, dict], commands: dict[str, str] | None = None) -> str:
+    """One table row per run (its train options in the last column), the onset subset's AUC where there is one."""
+    head = "| run | " + " | ".join(COLUMNS) + " | onset auc | train options |"
+    rule = "|" + "---|" * (len(COLUMNS) + 3)
     rows = [head, rule]
     for name, metrics in results.items():
         cells = []
         for key in COLUMNS:
             value = metrics.get(key)
-            cells.append(f"{value:.4f}" if isinstance(value, float) else str(value))
+            cells.append(f"{value:.4f}" if isinstance(value, float) else "-" if value is None else str(value))
         onset = metrics.get("onset") or {}
         onset_auc = onset.get("auc")
         cells.append(f"{onset_auc:.4f}" if isinstance(onset_auc, float) else "-")
+        cells.append(f"`{(commands or {}).get(name, '')}`")
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -53,7 +88,11 @@ def main() -> None:
     parser.add_argument("--root", type=Path, required=True, help="JAAD root with annotation folders and split_ids")
     parser.add_argument("--out", type=Path, default=Path("out/jaad_val"))
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--runs", nargs="*", default=list(RUNS), choices=list(RUNS))
+    parser.add_argument("--suite", choices=list(SUITES), default="protocols",
+                        help="protocols: the graph model under each protocol; models: baselines, the concat->graph "
+                             "recipe and the location model; ablations: the paper's switches; all")
+    parser.add_argument("--runs", nargs="*", default=None, choices=list(RUNS), help="these runs instead of a suite")
+    parser.add_argument("--keep", action="store_true", help="reuse the val JSON of runs already done in --out")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="extra options for every train")
     args = parser.parse_args()
 
@@ -63,12 +102,18 @@ def main() -> None:
     stipgraph("features", "--dataset", "jaad", "--root", str(args.root), "--out", str(cache), "--no-progress")
     results: dict[str, dict] = {}
     seconds: dict[str, float] = {}
-    for name in args.runs:
+    commands: dict[str, str] = {}
+    for name in args.runs or SUITES[args.suite]:
         run_dir = args.out / name
-        begin = time.perf_counter()
-        stipgraph("train", "--cache", str(cache), "--out", str(run_dir), "--seed", str(args.seed), *RUNS[name],
-                  *args.extra)
         json_out = args.out / f"{name}.val.json"
+        options = [option.format(out=args.out) for option in RUNS[name]]
+        commands[name] = " ".join(RUNS[name]).replace("{out}/", "runs/")
+        if json_out.exists() and args.keep:
+            results[name] = json.loads(json_out.read_text())
+            continue
+        begin = time.perf_counter()
+        stipgraph("train", "--cache", str(cache), "--out", str(run_dir), "--seed", str(args.seed), *options,
+                  *args.extra)
         stipgraph("eval", "--cache", str(cache), "--checkpoint", str(run_dir), "--split", "val",
                   "--json", str(json_out))
         seconds[name] = round(time.perf_counter() - begin, 1)
@@ -80,9 +125,11 @@ def main() -> None:
         "val": {name: {key: metrics.get(key) for key in COLUMNS} | {"onset_auc": (metrics.get("onset") or {}).get("auc")}
                 for name, metrics in results.items()},
     }
+    summary["commands"] = commands
     print(json.dumps(summary, indent=2))
-    (args.out / "summary.md").write_text(markdown(results) + "\n")
-    print(markdown(results))
+    table = markdown(results, commands)
+    (args.out / f"summary_{args.suite if not args.runs else 'runs'}.md").write_text(table + "\n")
+    print(table)
 
 
 if __name__ == "__main__":

@@ -171,7 +171,7 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
         click.option("--model", default="graph", show_default=True,
-                     help="graph, concat, gru_boxes, cnn1d, constant_velocity, boosted, or location."),
+                     help="graph, concat, gru_boxes, cnn1d, constant_velocity, boosted, boosted_switching, or location."),
         click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default="paper", show_default=True),
         click.option("--subset", type=click.Choice(["beh", "all"]), default="beh", show_default=True,
                      help="Benchmark sample set: behaviour tracks, or with bystanders."),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from stipgraph.graphmodel import evaluate
 from stipgraph.graphmodel.config import AUX_NAMES, CLASSICAL_MODELS, NEURAL_MODELS, EvalConfig, ModelConfig, TrainConfig
 from stipgraph.graphmodel.evaluate import split_metrics, split_windows
 from stipgraph.graphmodel.model import CONTRACT_KEYS, build_model
-from stipgraph.graphmodel.samples import INPUT_KEYS, SampleSet
+from stipgraph.graphmodel.samples import INPUT_KEYS, SampleSet, context_spatial_vectors
 from stipgraph.graphmodel.train import METRIC_COLUMNS
 
 torch.set_num_threads(2)
@@ -240,3 +241,48 @@ def test_classical_refuses_neural_names(tiny_cache, tmp_path: Path):
         baselines.run_classical(TrainConfig(cache=tiny_cache, out=tmp_path / "run", model="graph", progress=False))
     with pytest.raises(InputError):
         baselines.predict_classical(tmp_path / "nowhere", None)
+
+
+class PlantedSamples:
+    """What `boosted_switching` reads from a sample set, for windows with a planted two-state rule:
+    crossing now iff context feature 0 is on at the last frame; a pedestrian not crossing starts
+    iff the box moves fast sideways; one crossing keeps crossing iff context feature 1 is on."""
+
+    def __init__(self, n, frames, horizon, seed):
+        rng = np.random.default_rng(seed)
+        boxes, _, velocity = moving_boxes(n, frames, seed)
+        now = rng.integers(0, 2, n)
+        keeps = rng.integers(0, 2, n)
+        context = rng.normal(0, 1, (n, frames, 3))
+        context[:, -1, 0] = now
+        context[:, :, 1] = keeps[:, None]
+        starts = np.abs(velocity) > 0.005
+        self.future = np.where(now == 1, keeps, starts).astype(np.int64)[:, None].repeat(horizon, axis=1)
+        self.observed = np.zeros((n, frames), np.int64)
+        self.observed[:, -1] = now
+        self.windows = [SimpleNamespace(video="v", track=str(i), start=0, stop=frames) for i in range(n)]
+        self.tracks = {str(i): SimpleNamespace(context=context[i], context_spatial=context_spatial_vectors(
+            boxes[i] * [1000, 500, 1000, 500], 1000, 500)) for i in range(n)}
+        self.dims = {"context": 3}
+
+    def track(self, window):
+        return self.tracks[window.track]
+
+    def future_targets(self):
+        return self.future
+
+    def observed_targets(self):
+        return self.observed, np.ones_like(self.observed, dtype=bool)
+
+
+def test_boosted_switching_learns_a_planted_two_state_rule():
+    horizon = 4
+    train_set, test_set = PlantedSamples(400, 10, horizon, 0), PlantedSamples(300, 10, horizon, 1)
+    fitted = baselines.fit_switching(train_set, "paper", horizon, seed=0)
+    assert set(fitted) == {"gate", "start", "stay"}
+    prob = baselines.switching_probabilities(fitted, test_set, "paper", horizon)
+    assert prob.shape == (300, horizon)
+    accuracy = ((prob > 0.5) == test_set.future).mean()
+    assert accuracy > 0.9, accuracy  # chance about 0.5; the box alone cannot tell crossing now
+    gate = fitted["gate"].predict_proba(baselines.switching_features(test_set))[:, 1]
+    assert ((gate > 0.5) == test_set.observed[:, -1]).mean() > 0.95

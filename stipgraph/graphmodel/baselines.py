@@ -1,6 +1,6 @@
 """Classical baselines: windows of a feature cache -> fitted scikit-learn models, run directories, (W, K) probabilities.
 
-Both read only the pedestrian's box over the observed frames, recovered from the
+The first two read only the pedestrian's box over the observed frames, recovered from the
 `context_spatial` input (the pedestrian against the whole image), so they work on any feature
 mode; no label, track kind or track attribute is an input.
 
@@ -12,6 +12,14 @@ mode; no label, track kind or track attribute is an input.
 - `boosted`: a HistGradientBoostingClassifier on hand-made box-motion features of the observed
   window (last box, velocities over several lags, acceleration, jitter, range of motion), one
   row per (window, future frame) with the future frame offset as a feature.
+- `boosted_switching`: a two-state model of the same family that also reads the scene context
+  (the context node's features at the last observed frame and their change over the window:
+  traffic and ego-vehicle state in geometry mode). A recogniser gives the probability g that
+  the pedestrian is crossing at the last observed frame; a "start" expert, fitted only on
+  windows not crossing then, gives the probability of crossing by each future frame; a "stay"
+  expert, fitted on windows crossing then, the probability of still crossing. The prediction is
+  g * stay + (1 - g) * start. The crossing state at the last observed frame is a target: it
+  chooses which windows fit which expert and trains the recogniser, never an input.
 
 Fitted estimators are stored with joblib in `model.joblib`; `model.pt` beside it holds only the
 run config (an empty state_dict) so run directories look the same to every reader.
@@ -118,6 +126,76 @@ def boosted_rows(boxes: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return np.concatenate([repeated, step], axis=1)
 
 
+def context_features(samples) -> np.ndarray:
+    """Scene context (W, 2 * Dc) of every window: the context node's features at the last observed
+    frame and their mean over the last 5 frames minus the first 5 (a change of traffic or ego state)."""
+    rows = []
+    for window in samples.windows:
+        context = samples.track(window).context[window.start : window.stop].astype(np.float64)  # (T, Dc)
+        span = min(5, len(context))
+        rows.append(np.concatenate([context[-1], context[-span:].mean(axis=0) - context[:span].mean(axis=0)]))
+    return np.stack(rows) if rows else np.zeros((0, 2 * samples.dims.get("context", 0)))
+
+
+def switching_features(samples) -> np.ndarray:
+    """Window features (W, F) of `boosted_switching`: box motion and scene context."""
+    return np.concatenate([motion_features(window_boxes(samples)), context_features(samples)], axis=1)
+
+
+def per_offset_rows(features: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(W, F) window features -> (W * n_offsets, F + 1) rows, the offset appended, window-major."""
+    repeated = np.repeat(features, len(offsets), axis=0)
+    return np.concatenate([repeated, np.tile(offsets, len(features))[:, None]], axis=1)
+
+
+def crossing_now(samples) -> tuple[np.ndarray, np.ndarray]:
+    """Targets of the recogniser: crossing (W,) at each window's last observed frame and whether it is known."""
+    observed, known = samples.observed_targets()  # (W, T) each
+    return observed[:, -1].astype(np.int64), known[:, -1].astype(bool)
+
+
+def fit_switching(samples, protocol: str, horizon: int, seed: int) -> dict[str, Any]:
+    """The three estimators of `boosted_switching` fitted on a training sample set."""
+    offsets = future_offsets(protocol, horizon)
+    features = switching_features(samples)  # (W, F)
+    rows = per_offset_rows(features, offsets)
+    targets = row_targets(samples, protocol, len(offsets))
+    now, known = crossing_now(samples)
+    crossing = known & (now == 1)  # unknown states (bystanders) are not crossing: their label is 0
+    fitted: dict[str, Any] = {}
+    if np.unique(now[known]).size == 2:
+        fitted["gate"] = make_estimator("boosted", seed).fit(features[known], now[known])
+    for name, windows in (("start", ~crossing), ("stay", crossing)):
+        chosen = np.repeat(windows, len(offsets))
+        values = targets[chosen]
+        if values.size == 0:
+            fitted[name] = None
+        elif np.unique(values).size < 2:
+            fitted[name] = float(values[0])
+        else:
+            fitted[name] = make_estimator("boosted", seed).fit(rows[chosen], values)
+    return fitted
+
+
+def switching_probabilities(fitted: dict[str, Any], samples, protocol: str, horizon: int) -> np.ndarray:
+    """(W, n_offsets) probabilities g * stay + (1 - g) * start of a fitted `boosted_switching`."""
+    offsets = future_offsets(protocol, horizon)
+    features = switching_features(samples)
+    rows = per_offset_rows(features, offsets)
+    gate = fitted.get("gate")
+    g = gate.predict_proba(features)[:, 1] if gate is not None else np.zeros(len(features))
+
+    def expert(name: str) -> np.ndarray:
+        model = fitted[name]
+        if model is None or isinstance(model, float):
+            return np.full(len(rows), 0.0 if model is None else model)
+        return model.predict_proba(rows)[:, 1]
+
+    start = expert("start").reshape(len(features), len(offsets))
+    stay = expert("stay").reshape(len(features), len(offsets))
+    return g[:, None] * stay + (1.0 - g[:, None]) * start
+
+
 def make_estimator(name: str, seed: int):
     """An unfitted scikit-learn estimator for a classical model name."""
     if name == "constant_velocity":
@@ -150,8 +228,11 @@ def probabilities(fitted: dict[str, Any], samples, horizon_frames: int | None = 
     horizon = horizon if horizon_frames is None else int(horizon_frames)
     if len(samples) == 0:
         return np.zeros((0, horizon))
-    rows, offsets = design_matrix(fitted["model"], samples, protocol, horizon)
-    prob = fitted["estimator"].predict_proba(rows)[:, 1].reshape(len(samples), len(offsets))  # (W, n_offsets)
+    if fitted["model"] == "boosted_switching":
+        prob = switching_probabilities(fitted["estimator"], samples, protocol, horizon)
+    else:
+        rows, offsets = design_matrix(fitted["model"], samples, protocol, horizon)
+        prob = fitted["estimator"].predict_proba(rows)[:, 1].reshape(len(samples), len(offsets))  # (W, n_offsets)
     return prob.mean(axis=1, keepdims=True) if protocol == "benchmark" else prob
 
 
@@ -193,14 +274,19 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
             sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache),
                                     resident_mb=cfg.resident_mb)
     train_set, val_set = sets["train"], sets["val"]
-    rows, offsets = design_matrix(cfg.model, train_set, cfg.protocol, cfg.horizon_frames)
-    targets = row_targets(train_set, cfg.protocol, len(offsets))
-    if np.unique(targets).size < 2:
+    if np.unique(train_set.future_targets()).size < 2:
         raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
     with threadpool_limits(max(1, cfg.num_threads)):
-        estimator = make_estimator(cfg.model, cfg.seed).fit(rows, targets)
+        if cfg.model == "boosted_switching":
+            estimator: Any = fit_switching(train_set, cfg.protocol, cfg.horizon_frames, cfg.seed)
+        else:
+            rows, offsets = design_matrix(cfg.model, train_set, cfg.protocol, cfg.horizon_frames)
+            estimator = make_estimator(cfg.model, cfg.seed).fit(rows, row_targets(train_set, cfg.protocol,
+                                                                                  len(offsets)))
+    features = ("pedestrian box (from context_spatial) and scene context" if cfg.model == "boosted_switching"
+                else "pedestrian box (from context_spatial)")
     model_config = {"model": cfg.model, "protocol": cfg.protocol, "horizon_frames": cfg.horizon_frames,
-                    "obs_frames": cfg.obs_frames, "features": "pedestrian box (from context_spatial)"}
+                    "obs_frames": cfg.obs_frames, "features": features}
     fitted = dict(model_config, estimator=estimator)
     val = split_metrics(cfg.protocol, val_set, probabilities(fitted, val_set))
 

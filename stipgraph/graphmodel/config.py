@@ -12,7 +12,7 @@ from stipgraph.graphmodel.windows import PROTOCOLS, SUBSETS
 NEURAL_MODELS = ("graph", "concat", "gru_boxes", "cnn1d")
 """Built by `model.build_model`: graph (the paper), concat (no graph, pooled objects), gru_boxes
 (a GRU on the pedestrian features alone), cnn1d (a 1D temporal CNN, K future logits directly)."""
-CLASSICAL_MODELS = ("constant_velocity", "boosted")
+CLASSICAL_MODELS = ("constant_velocity", "boosted", "boosted_switching")
 """Fitted by `baselines.run_classical`: box extrapolation + logistic regression, gradient boosting."""
 MODELS = NEURAL_MODELS + CLASSICAL_MODELS
 GRAPH_TYPES = ("star", "fully_connected")
@@ -20,6 +20,7 @@ FULLY_CONNECTED_EDGES = ("learned", "uniform")
 FEATURE_SETS = ("pedestrian_only", "with_context", "with_object_class")
 TEMPORAL_POOLS = ("mean", "last")
 FUTURE_HEADS = ("gru", "switching")
+SWITCHING_LOSSES = ("mixed", "teacher")
 SPLITS = ("train", "val", "test")
 ADJACENCY_NORMS = ("none", "row")
 DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16}
@@ -228,6 +229,8 @@ class TrainConfig:
     aux_weight: float = 0.2  # total weight of the auxiliary behaviour losses
     aux_weights: dict[str, float] | None = None  # relative weight per AUX_NAMES name; see aux_loss_weights
     observed_weight: float = 0.5  # weight of the observed-frame crossing loss
+    onset_weight: float = 1.0  # future loss weight of onset windows (not crossing at the last observed frame)
+    switching_loss: str = "mixed"  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
     grad_clip: float = 5.0
     patience: int = 5  # early stopping: epochs without a better val score (0: never stop early)
     lr_schedule: str = "cosine"  # cosine | plateau | none
@@ -252,6 +255,9 @@ class TrainConfig:
                             ("epochs", self.epochs), ("batch_size", self.batch_size)):
             if value < 1:
                 raise ValueError(f"{name} must be positive, not {value}")
+        _check_choice("switching_loss", self.switching_loss, SWITCHING_LOSSES)
+        if self.onset_weight <= 0:
+            raise ValueError(f"onset_weight must be positive, not {self.onset_weight}")
         if self.resident_mb < 0:
             raise ValueError(f"resident_mb must be >= 0 (0: no limit), not {self.resident_mb}")
         if self.adjacency_norm not in ADJACENCY_NORMS:

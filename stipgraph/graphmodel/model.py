@@ -134,6 +134,16 @@ def switching_logits(now_logit: torch.Tensor, hazard_logits: torch.Tensor) -> to
     return torch.log(prob) - torch.log1p(-prob)
 
 
+def switching_branch_logits(hazard_logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Logits (B, K) of the two branches of `switching_logits`: crossing by step k having started
+    out not crossing (1 - prod (1 - start_j)), and still crossing having started out crossing."""
+    log_out = torch.cumsum(-F.softplus(hazard_logits[..., 0]), dim=1)  # (B, K): log P(no start yet)
+    log_in = torch.cumsum(-F.softplus(hazard_logits[..., 1]), dim=1)  # (B, K): log P(no stop yet)
+    started = (-torch.expm1(log_out)).clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
+    stayed = log_in.exp().clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
+    return torch.log(started) - torch.log1p(-started), torch.log(stayed) - torch.log1p(-stayed)
+
+
 def box_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = BOX_MOTION_LAGS) -> torch.Tensor:
     """Motion of the pedestrian's box against the image centre line, (B, T, 8) -> (B, T, 4 + 4 * len(lags)).
 

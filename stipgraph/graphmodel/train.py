@@ -119,6 +119,10 @@ def _masked_bce(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor,
 class WindowLoss:
     """Future + observed_weight * observed + aux_weight * auxiliary BCE; crossing terms class-balanced.
 
+    With `onset_weight` w != 1 the future term is a weighted mean in which each onset window (one
+    not crossing at its last observed frame) counts w times: onset is derived from targets, so
+    it only weighs the loss and never reaches the model.
+
     Without `aux_weights` the auxiliary term is one BCE pooled over every known auxiliary target;
     with them it is the sum of per-name BCEs weighted by `config.aux_loss_weights` (total aux_weight).
     """
@@ -128,15 +132,38 @@ class WindowLoss:
         self.future_pos = torch.tensor(positive_weight(train_set.future_targets()), device=cfg.device)
         self.observed_pos = torch.tensor(positive_weight(observed, observed_mask), device=cfg.device)
         self.observed_weight = cfg.observed_weight
+        self.onset_weight = float(getattr(cfg, "onset_weight", 1.0))
+        self.switching_teacher = getattr(cfg, "switching_loss", "mixed") == "teacher"
         self.aux_weight = cfg.aux_weight
         relative = getattr(cfg, "aux_weights", None)
         self.aux_name_weights = None if relative is None else aux_loss_weights(cfg.aux_weight, relative)
 
+    def _teacher_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Switching head trained branch by branch: the start branch on windows not crossing at the
+        last observed frame, the stay branch on those crossing, the now logit on that frame's label
+        (windows whose last label is unknown train neither branch)."""
+        future = batch["future"]
+        started, stayed = model_module.switching_branch_logits(out["hazard_logits"][:, : future.shape[1]])
+        last, known = batch["observed"][:, -1], batch["observed_mask"][:, -1]  # (B,)
+        onset = (known & (last == 0))[:, None].expand_as(future)
+        crossing = (known & (last == 1))[:, None].expand_as(future)
+        loss = _masked_bce(started, future, onset, self.future_pos) + _masked_bce(stayed, future, crossing, None)
+        return loss + _masked_bce(out["now_logits"].squeeze(-1), last, known, self.observed_pos)
+
     def __call__(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
         batch = {key: batch[key].to(self.future_pos.device) for key in TARGET_KEYS}
         future = batch["future"]
-        loss = F.binary_cross_entropy_with_logits(out["future_logits"][:, : future.shape[1]], future,
-                                                  pos_weight=self.future_pos)
+        logits = out["future_logits"][:, : future.shape[1]]
+        if self.switching_teacher and "hazard_logits" in out:
+            loss = logits.new_zeros(())
+        elif self.onset_weight == 1.0:
+            loss = F.binary_cross_entropy_with_logits(logits, future, pos_weight=self.future_pos)
+        else:  # onset windows (not crossing at the last observed frame) weigh more; a target used as a weight only
+            per_window = torch.where(batch["onset"], self.onset_weight, 1.0).to(logits.dtype)  # (B,)
+            elements = F.binary_cross_entropy_with_logits(logits, future, pos_weight=self.future_pos, reduction="none")
+            loss = (elements * per_window[:, None]).sum() / (per_window.sum() * future.shape[1])
+        if self.switching_teacher and "hazard_logits" in out:
+            loss = loss + self._teacher_loss(out, batch)
         if self.observed_weight:
             loss = loss + self.observed_weight * _masked_bce(out["observed_logits"], batch["observed"],
                                                              batch["observed_mask"], self.observed_pos)
