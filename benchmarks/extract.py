@@ -153,8 +153,14 @@ def set_mmap_threshold(size: int) -> bool:
         return False
 
 
-def child_memory(root: Path, batch_size: int, input_size: int, device: str, mmap_threshold: int = 0) -> dict[str, Any]:
-    """In this (fresh) process: peak RSS before and during one extraction, and its tracemalloc peak."""
+def child_memory(root: Path, batch_size: int, input_size: int, device: str, mmap_threshold: int = 0,
+                 trim: bool = True) -> dict[str, Any]:
+    """In this (fresh) process: peak RSS before and during one extraction, and its tracemalloc peak
+    (`trim` False: without the periodic malloc_trim of `visual.TRIM_EVERY_FRAMES`)."""
+    from stipgraph.extract import visual
+
+    if not trim:
+        visual.TRIM_EVERY_FRAMES = 0
     fixed = set_mmap_threshold(mmap_threshold) if mmap_threshold else False
     encoders = load_encoders(input_size, device)
     for encoder in encoders:  # warm-up: lazy allocations of the forward pass happen before the baseline
@@ -173,6 +179,7 @@ def child_memory(root: Path, batch_size: int, input_size: int, device: str, mmap
     return {
         "frames": int(timings["frames"]),
         "malloc_mmap_threshold": int(mmap_threshold) if fixed else "glibc default (dynamic)",
+        "trim_every_frames": visual.TRIM_EVERY_FRAMES,
         "seconds": round(seconds, 3),
         "images": int(timings["appearance_images"] + timings["mask_images"]),
         "baseline_rss_mb": round(baseline, 1),
@@ -185,11 +192,11 @@ def child_memory(root: Path, batch_size: int, input_size: int, device: str, mmap
     }
 
 
-def measure_memory(root: Path, args: argparse.Namespace, mmap_threshold: int = 0) -> dict[str, Any]:
+def measure_memory(root: Path, args: argparse.Namespace, mmap_threshold: int = 0, trim: bool = True) -> dict[str, Any]:
     """One extraction of `root` in a fresh child process; its memory report."""
     command = [sys.executable, os.path.abspath(__file__), "--child", str(root), "--batch-size", str(args.batch_size),
                "--input-size", str(args.input_size), "--threads", str(args.threads), "--device", args.device,
-               "--child-mmap-threshold", str(mmap_threshold)]
+               "--child-mmap-threshold", str(mmap_threshold)] + ([] if trim else ["--child-no-trim"])
     done = subprocess.run(command, check=True, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -246,6 +253,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="also run the memory runs with glibc mallopt(M_MMAP_THRESHOLD, BYTES), e.g. 1048576")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)  # internal: one memory run on this root
     parser.add_argument("--child-mmap-threshold", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--child-no-trim", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--compare-trim", action="store_true",
+                        help="also run the memory runs without the periodic malloc_trim, side by side")
+    parser.add_argument("--no-throughput", action="store_true", help="memory runs only")
     args = parser.parse_args(argv)
     if args.frames < 2 or args.batch_size < 1 or args.input_size < 32 or args.threads < 1 or args.repeat < 1:
         parser.error("need --frames >= 2, --batch-size >= 1, --input-size >= 32, --threads >= 1, --repeat >= 1")
@@ -257,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     if args.child is not None:
         print(json.dumps(child_memory(args.child, args.batch_size, args.input_size, args.device,
-                                      args.child_mmap_threshold)))
+                                      args.child_mmap_threshold, trim=not args.child_no_trim)))
         return
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="stipgraph-bench-extract-") as folder:
@@ -271,13 +282,16 @@ def main(argv: list[str] | None = None) -> None:
             "repeat": args.repeat, "device": args.device,
             "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "torch": str(torch.__version__)},
         }
-        report.update(measure_throughput(short, args))
-        report["target_ratio"] = TARGET_RATIO
-        report["meets_target"] = report["ratio"] >= TARGET_RATIO
+        if not args.no_throughput:
+            report.update(measure_throughput(short, args))
+            report["target_ratio"] = TARGET_RATIO
+            report["meets_target"] = report["ratio"] >= TARGET_RATIO
         if not args.no_memory:
             long = make_root(Path(folder) / f"n{4 * args.frames}", 4 * args.frames, args.seed)
             thresholds = [0] + ([args.mmap_threshold] if args.mmap_threshold else [])
-            report["memory"] = [measure_memory(root, args, t) for t in thresholds for root in (short, long)]
+            trims = (True, False) if args.compare_trim else (True,)
+            report["memory"] = [measure_memory(root, args, t, trim) for trim in trims for t in thresholds
+                                for root in (short, long)]
     report["wall_s"] = round(time.perf_counter() - started, 1)
     print(json.dumps(report))
 

@@ -48,10 +48,13 @@ RUNS["paper_h30_graph_init_concat"] = [*PROTOCOL_ARGS["paper_h30"], "--init", "{
 RUNS.update({f"paper_h30_{name}": [*PROTOCOL_ARGS["paper_h30"], *args] for name, args in ABLATIONS.items()})
 RUNS["location_h30"] = ["--model", "location", "--horizon", "30"]
 """Train options of every named run; `{out}` is the output folder (the recipe run needs the concat run first)."""
+ENSEMBLES = {f"{protocol}_ensemble": [protocol, f"{protocol}_boosted_switching"] for protocol in PROTOCOL_ARGS}
+"""`stipgraph ensemble` of the graph model and boosted_switching, per protocol (members run first)."""
 SUITES = {
     "protocols": list(PROTOCOL_ARGS),
     "models": [f"{protocol}_{model}" for protocol in PROTOCOL_ARGS if protocol != "paper_h90" for model in BASELINES]
-    + ["paper_h90_boosted", "paper_h90_boosted_switching", "paper_h30_graph_init_concat", "location_h30"],
+    + ["paper_h90_boosted", "paper_h90_boosted_switching", "paper_h30_graph_init_concat", "location_h30"]
+    + list(ENSEMBLES),
     "ablations": [f"paper_h30_{name}" for name in ABLATIONS],
 }
 SUITES["all"] = [name for suite in ("protocols", "models", "ablations") for name in SUITES[suite]]
@@ -91,7 +94,8 @@ def main() -> None:
     parser.add_argument("--suite", choices=list(SUITES), default="protocols",
                         help="protocols: the graph model under each protocol; models: baselines, the concat->graph "
                              "recipe and the location model; ablations: the paper's switches; all")
-    parser.add_argument("--runs", nargs="*", default=None, choices=list(RUNS), help="these runs instead of a suite")
+    parser.add_argument("--runs", nargs="*", default=None, choices=list(RUNS) + list(ENSEMBLES),
+                        help="these runs instead of a suite")
     parser.add_argument("--keep", action="store_true", help="reuse the val JSON of runs already done in --out")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="extra options for every train")
     args = parser.parse_args()
@@ -106,6 +110,13 @@ def main() -> None:
     for name in args.runs or SUITES[args.suite]:
         run_dir = args.out / name
         json_out = args.out / f"{name}.val.json"
+        if name in ENSEMBLES:
+            commands[name] = "stipgraph ensemble " + " ".join(f"--checkpoint runs/{m}" for m in ENSEMBLES[name])
+            if not (json_out.exists() and args.keep):
+                stipgraph("ensemble", "--cache", str(cache), "--split", "val", "--json", str(json_out),
+                          *[part for m in ENSEMBLES[name] for part in ("--checkpoint", str(args.out / m))])
+            results[name] = json.loads(json_out.read_text())
+            continue
         options = [option.format(out=args.out) for option in RUNS[name]]
         commands[name] = " ".join(RUNS[name]).replace("{out}/", "runs/")
         if json_out.exists() and args.keep:

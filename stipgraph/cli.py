@@ -338,6 +338,31 @@ def evaluate(**options: Any) -> None:
 
 
 @main.command()
+@click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5).")
+@click.option("--checkpoint", "checkpoints", type=click.Path(path_type=Path), multiple=True, required=True,
+              help="A run folder written by train; give two or more.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="val", show_default=True)
+@click.option("--horizon", "horizon", type=click.IntRange(1), default=None,
+              help="Future frames to score [default: the shortest member's].")
+@click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the metrics here.")
+@guarded
+def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: int | None,
+             json_out: Path | None) -> None:
+    """Score the mean crossing probability of several runs (graph, baselines, boosted) on one split.
+
+    The members must be trained with the same protocol, subset, observed frames and stride on
+    this cache; each weighs the same, so nothing is tuned on the split scored.
+    """
+    from stipgraph.graphmodel.ensemble import run_ensemble
+
+    result = run_ensemble(cache, list(checkpoints), split=split, horizon=horizon, json_out=json_out)
+    click.echo(f"members: {', '.join(result['members'])}")
+    click.echo(format_metrics(result))
+    if json_out:
+        click.echo(f"metrics written to {json_out}")
+
+
+@main.command()
 @click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), required=True)
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root with videos.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (writes encoders.pt).")

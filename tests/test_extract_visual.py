@@ -187,6 +187,21 @@ def test_batch_size_does_not_change_features(scene):
             np.testing.assert_allclose(one["tracks"][track_id][name], many["tracks"][track_id][name], rtol=1e-4, atol=1e-5)
 
 
+def test_freed_memory_is_returned_every_few_frames_without_changing_features(scene, monkeypatch):
+    from stipgraph.extract import visual
+
+    path, video, encoder, mask_encoder = scene
+    plain = extract_video_visual(video, path, GroundTruthSegmenter(), encoder, mask_encoder, max_objects=2)
+    calls = []
+    monkeypatch.setattr(visual, "TRIM_EVERY_FRAMES", 2)
+    monkeypatch.setattr(visual, "RELEASE_FREE_MEMORY", lambda: calls.append(1))
+    trimmed = extract_video_visual(video, path, GroundTruthSegmenter(), encoder, mask_encoder, max_objects=2)
+    decoded = len({int(f) for t in video.tracks for f in t.frames})
+    assert len(calls) == decoded // 2 > 0
+    np.testing.assert_array_equal(plain["context"], trimmed["context"])
+    visual._malloc_trim()()  # the real call (glibc) or the no-op elsewhere: must not raise
+
+
 class RecordingSegmenter(GroundTruthSegmenter):
     def __init__(self):
         super().__init__()

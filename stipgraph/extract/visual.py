@@ -11,6 +11,8 @@ one frame per view (plus the output arrays). Context rows of frames no track nee
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -32,6 +34,30 @@ VIEW_OFFSETS = {"front": 0, "left": -1, "right": 1}
 """Shift of each STIP camera view on the joint canvas, in image widths."""
 
 DEFAULT_BATCH_SIZE = 32
+TRIM_EVERY_FRAMES = 32
+"""Decoded frames between two returns of freed heap memory to the system (glibc's malloc_trim); 0: never."""
+
+
+def _malloc_trim() -> Callable[[], None]:
+    """A call that hands freed heap pages back to the system where the C library can (glibc), else a no-op.
+
+    Full-HD frames are freed and reallocated every frame; glibc then serves them from a heap
+    whose freed pages it keeps, and a long video's resident set creeps up. Trimming every
+    TRIM_EVERY_FRAMES frames keeps it level at the cost of a heap walk.
+    """
+    try:
+        trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return lambda: None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+
+    def release() -> None:
+        trim(0)
+
+    return release
+
+
+RELEASE_FREE_MEMORY = _malloc_trim()
 DEFAULT_SELF_IOU = 0.5  # a detected person this close to the target pedestrian is the target itself
 
 
@@ -247,8 +273,10 @@ def extract_video_visual(
 
     clock = {"decode": 0.0, "segment": 0.0, "crop": 0.0}
     start = time.perf_counter()
-    for decoded in zip(*streams):
+    for count, decoded in enumerate(zip(*streams), 1):
         clock["decode"] += time.perf_counter() - start
+        if TRIM_EVERY_FRAMES and count % TRIM_EVERY_FRAMES == 0:
+            RELEASE_FREE_MEMORY()
         frame_index = decoded[0][0]
         rgb_of = {view: rgb for view, (_, rgb) in zip(names, decoded)}
         start = time.perf_counter()

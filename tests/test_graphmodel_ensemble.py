@@ -1,0 +1,65 @@
+"""`stipgraph ensemble`: the mean of members' probabilities, scored like eval; mismatched members refused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from stipgraph.cli import main
+from stipgraph.graphmodel import baselines, evaluate, train
+from stipgraph.graphmodel.cache_reader import open_cache
+from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+from stipgraph.graphmodel.ensemble import run_ensemble
+from stipgraph.graphmodel.evaluate import load_model, predict_probabilities, split_metrics, split_windows
+from stipgraph.graphmodel.samples import SampleSet
+
+SETTINGS = dict(obs_frames=10, horizon_frames=6, stride_frames=10, num_threads=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_cache, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ensemble")
+    graph = folder / "graph"
+    train.run(TrainConfig(cache=tiny_cache, out=graph, epochs=2, hidden_size=16, edge_dim=8, **SETTINGS))
+    boosted = folder / "boosted"
+    baselines.run_classical(TrainConfig(cache=tiny_cache, out=boosted, model="boosted", **SETTINGS))
+    bench = folder / "bench"
+    baselines.run_classical(TrainConfig(cache=tiny_cache, out=bench, model="boosted", protocol="benchmark",
+                                        num_threads=1, progress=False))
+    return graph, boosted, bench
+
+
+def test_ensemble_scores_the_mean_of_its_members(tiny_cache, runs, tmp_path):
+    graph, boosted, _ = runs
+    result = run_ensemble(tiny_cache, [graph, boosted], split="val", json_out=tmp_path / "e.json", num_threads=1)
+    assert json.loads((tmp_path / "e.json").read_text())["auc"] == result["auc"]
+    with open_cache(tiny_cache) as cache:
+        samples = SampleSet(cache, split_windows(cache, "val", "paper", 10, 6, "beh", 10), "paper")
+    state = evaluate.torch.load(graph / "model.pt", map_location="cpu", weights_only=True)
+    mean = (predict_probabilities(load_model(state), samples, 64) + baselines.predict_classical(boosted, samples)) / 2
+    expected = split_metrics("paper", samples, mean)
+    for key in ("accuracy_mean", "auc", "f1", "ece", "samples"):
+        assert result[key] == pytest.approx(expected[key]), key
+    assert result["members"] == [str(graph), str(boosted)] and result["horizon"] == 6
+    alone = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=graph, split="val", num_threads=1))
+    twice = run_ensemble(tiny_cache, [graph, graph], split="val", num_threads=1)
+    assert twice["auc"] == pytest.approx(alone["auc"]) and twice["accuracy_mean"] == pytest.approx(alone["accuracy_mean"])
+    assert run_ensemble(tiny_cache, [graph, boosted], horizon=3, num_threads=1)["horizon"] == 3
+
+
+@pytest.mark.parametrize("case, message", [
+    ("protocol", "members differ in protocol"),
+    ("single", "at least two --checkpoint"),
+    ("horizon", "shortest member's horizon"),
+])
+def test_bad_ensembles_are_one_clear_line(tiny_cache, runs, case, message):
+    graph, boosted, bench = runs
+    args = {"protocol": [graph, bench], "single": [graph], "horizon": [graph, boosted]}[case]
+    options = ["ensemble", "--cache", str(tiny_cache)] + [part for run in args for part in ("--checkpoint", str(run))]
+    if case == "horizon":
+        options += ["--horizon", "7"]
+    result = CliRunner().invoke(main, options)
+    assert result.exit_code == 2, result.output
+    assert message in result.output
