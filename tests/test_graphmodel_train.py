@@ -56,6 +56,21 @@ def test_writes_run_directory(trained, tiny_cache):
     assert ("tensorboard is not installed" in log) != tensorboard and (out / "tensorboard").is_dir() == tensorboard
 
 
+def test_tensorboard_has_the_epochs_of_metrics_csv(trained):
+    pytest.importorskip("tensorboard")  # a dev extra: installed by `make install`
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, _ = trained
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    with open(out / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert {"val/auc", "val/loss", "train/train_loss", "train/lr"} <= set(events.Tags()["scalars"])
+    scalars = events.Scalars("val/auc")
+    assert [s.step for s in scalars] == [int(r["epoch"]) for r in rows]
+    assert [s.value for s in scalars] == pytest.approx([float(r["val_auc"]) for r in rows], rel=1e-6)
+
+
 def test_checkpoint_loads_with_weights_only(trained, tiny_cache):
     out, summary = trained
     state = torch.load(out / "model.pt", weights_only=True)
