@@ -79,7 +79,7 @@ def main(debug: bool) -> None:
     """Predict whether pedestrians are about to cross, with spatiotemporal graphs.
 
     Stage one (`features`) reads a dataset once and writes a feature cache; stage two
-    (`train`, `eval`) works on that cache alone. `demo` runs both on a bundled subset of
+    (`train`, `eval`) works on that cache alone. `demo` runs both on the bundled copy of
     the real JAAD annotations.
     """
 
@@ -452,7 +452,7 @@ def synth(dataset_format: str, out: Path, videos: int, frames: int | None, seed:
 @click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs [default: the trainer's].")
 @guarded
 def demo(out: Path, epochs: int | None) -> None:
-    """Run the whole pipeline on the bundled subset of the real JAAD annotations."""
+    """Run the whole pipeline on the bundled JAAD annotations (default train and val videos)."""
     from stipgraph.demo import run_demo
 
     for title, result in run_demo(out, epochs=epochs):

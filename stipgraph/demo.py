@@ -23,7 +23,7 @@ def unpack_demo_dataset(out: Path) -> Path:
 
 
 def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, Any]]]:
-    """Features, training and val evaluation on the bundled subset; returns titled results."""
+    """Features, training and val evaluation on the bundled JAAD annotations; returns titled results."""
     from stipgraph.extract.run import FeaturesConfig, run_features
     from stipgraph.graphmodel import evaluate, train
     from stipgraph.graphmodel.config import EvalConfig, TrainConfig
