@@ -286,3 +286,21 @@ def test_boosted_switching_learns_a_planted_two_state_rule():
     assert accuracy > 0.9, accuracy  # chance about 0.5; the box alone cannot tell crossing now
     gate = fitted["gate"].predict_proba(baselines.switching_features(test_set))[:, 1]
     assert ((gate > 0.5) == test_set.observed[:, -1]).mean() > 0.95
+
+
+def test_boosted_switching_fits_its_recogniser_on_denser_train_windows(tiny_cache, tmp_path: Path, monkeypatch):
+    seen = {}
+    original = baselines.fit_switching
+
+    def recording(samples, protocol, horizon, seed, gate_samples=None):
+        seen["experts"], seen["gate"] = samples, gate_samples
+        return original(samples, protocol, horizon, seed, gate_samples)
+
+    monkeypatch.setattr(baselines, "fit_switching", recording)
+    cfg = TrainConfig(cache=tiny_cache, out=tmp_path / "run", model="boosted_switching", obs_frames=10,
+                      horizon_frames=6, stride_frames=10, gate_stride_frames=2, num_threads=1, progress=False)
+    summary = baselines.run_classical(cfg)
+    assert len(seen["gate"]) > len(seen["experts"]) == summary["train_windows"]
+    with open_cache(tiny_cache) as cache:
+        train_videos = {row["video"] for row in cache.rows("train")}
+    assert {w.video for w in seen["gate"].windows} <= train_videos  # the recogniser never sees val

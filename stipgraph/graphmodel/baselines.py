@@ -19,7 +19,9 @@ mode; no label, track kind or track attribute is an input.
   windows not crossing then, gives the probability of crossing by each future frame; a "stay"
   expert, fitted on windows crossing then, the probability of still crossing. The prediction is
   g * stay + (1 - g) * start. The crossing state at the last observed frame is a target: it
-  chooses which windows fit which expert and trains the recogniser, never an input.
+  chooses which windows fit which expert and trains the recogniser, never an input. Under the
+  paper protocol the recogniser is fitted on train windows at `gate_stride_frames` (default 3,
+  denser than the experts' `stride_frames`).
 
 Fitted estimators are stored with joblib in `model.joblib`; `model.pt` beside it holds only the
 run config (an empty state_dict) so run directories look the same to every reader.
@@ -154,8 +156,10 @@ def crossing_now(samples) -> tuple[np.ndarray, np.ndarray]:
     return observed[:, -1].astype(np.int64), known[:, -1].astype(bool)
 
 
-def fit_switching(samples, protocol: str, horizon: int, seed: int) -> dict[str, Any]:
-    """The three estimators of `boosted_switching` fitted on a training sample set."""
+def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=None) -> dict[str, Any]:
+    """The three estimators of `boosted_switching` fitted on a training sample set; the recogniser
+    on `gate_samples` when given (denser windows of the same split: it needs only each window's
+    features and last observed label, so more windows are cheap and help it)."""
     offsets = future_offsets(protocol, horizon)
     features = switching_features(samples)  # (W, F)
     rows = per_offset_rows(features, offsets)
@@ -163,8 +167,12 @@ def fit_switching(samples, protocol: str, horizon: int, seed: int) -> dict[str, 
     now, known = crossing_now(samples)
     crossing = known & (now == 1)  # unknown states (bystanders) are not crossing: their label is 0
     fitted: dict[str, Any] = {}
-    if np.unique(now[known]).size == 2:
-        fitted["gate"] = make_estimator("boosted", seed).fit(features[known], now[known])
+    gate_features, gate_now, gate_known = features, now, known
+    if gate_samples is not None:
+        gate_features = switching_features(gate_samples)
+        gate_now, gate_known = crossing_now(gate_samples)
+    if np.unique(gate_now[gate_known]).size == 2:
+        fitted["gate"] = make_estimator("boosted", seed).fit(gate_features[gate_known], gate_now[gate_known])
     for name, windows in (("start", ~crossing), ("stay", crossing)):
         chosen = np.repeat(windows, len(offsets))
         values = targets[chosen]
@@ -261,6 +269,7 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.model not in CLASSICAL_MODELS:
         raise InputError(f"{cfg.model!r} is not a classical model ({', '.join(CLASSICAL_MODELS)})")
     started = time.perf_counter()
+    gate_set = None  # boosted_switching, paper protocol: denser train windows for its recogniser
     with open_cache(cfg.cache) as cache:
         identity = cache_identity(cache)
         fps = float(cache.fps)
@@ -273,12 +282,17 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
                                  f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
             sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache),
                                     resident_mb=cfg.resident_mb)
+            if split == "train" and cfg.model == "boosted_switching" and cfg.protocol == "paper":
+                gate_windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames,
+                                             cfg.subset, cfg.gate_stride_frames)
+                gate_set = SampleSet(cache, gate_windows, cfg.protocol, max_objects=cache_max_objects(cache),
+                                     resident_mb=cfg.resident_mb)
     train_set, val_set = sets["train"], sets["val"]
     if np.unique(train_set.future_targets()).size < 2:
         raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
     with threadpool_limits(max(1, cfg.num_threads)):
         if cfg.model == "boosted_switching":
-            estimator: Any = fit_switching(train_set, cfg.protocol, cfg.horizon_frames, cfg.seed)
+            estimator: Any = fit_switching(train_set, cfg.protocol, cfg.horizon_frames, cfg.seed, gate_set)
         else:
             rows, offsets = design_matrix(cfg.model, train_set, cfg.protocol, cfg.horizon_frames)
             estimator = make_estimator(cfg.model, cfg.seed).fit(rows, row_targets(train_set, cfg.protocol,

@@ -231,6 +231,7 @@ class TrainConfig:
     observed_weight: float = 0.5  # weight of the observed-frame crossing loss
     onset_weight: float = 1.0  # future loss weight of onset windows (not crossing at the last observed frame)
     switching_loss: str = "mixed"  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
+    gate_stride_frames: int = 3  # boosted_switching, paper protocol: stride of the train windows fitting its recogniser
     grad_clip: float = 5.0
     patience: int = 5  # early stopping: epochs without a better val score (0: never stop early)
     lr_schedule: str = "cosine"  # cosine | plateau | none
@@ -252,7 +253,8 @@ class TrainConfig:
         obs = DEFAULT_OBS_FRAMES[self.protocol] if self.obs_frames is None else self.obs_frames
         horizon = 1 if self.protocol == "benchmark" else self.horizon_frames
         for name, value in (("obs_frames", obs), ("horizon_frames", horizon), ("stride_frames", self.stride_frames),
-                            ("epochs", self.epochs), ("batch_size", self.batch_size)):
+                            ("epochs", self.epochs), ("batch_size", self.batch_size),
+                            ("gate_stride_frames", self.gate_stride_frames)):
             if value < 1:
                 raise ValueError(f"{name} must be positive, not {value}")
         _check_choice("switching_loss", self.switching_loss, SWITCHING_LOSSES)
