@@ -257,10 +257,8 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
     counts), model.joblib (the estimator), model.pt (config only), metrics.csv (one row).
     """
     from stipgraph.graphmodel.cache_reader import open_cache  # evaluate/train import this module
-    from stipgraph.graphmodel.evaluate import (CHECKPOINT_FILE, CONFIG_FILE, cache_identity, cache_max_objects,
-                                               split_metrics, split_windows)
-    from stipgraph.graphmodel.samples import SampleSet
-    from stipgraph.graphmodel.train import METRIC_COLUMNS, METRICS_FILE
+    from stipgraph.graphmodel.evaluate import CHECKPOINT_FILE, CONFIG_FILE, cache_identity, split_metrics
+    from stipgraph.graphmodel.train import METRIC_COLUMNS, METRICS_FILE, TRAINING_SPLITS, split_samples
 
     try:
         cfg = cfg.resolved()
@@ -273,21 +271,9 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
     with open_cache(cfg.cache) as cache:
         identity = cache_identity(cache)
         fps = float(cache.fps)
-        sets = {}
-        for split in ("train", "val"):
-            windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
-                                    cfg.stride_frames)
-            if not windows:
-                raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
-                                 f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
-            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache),
-                                    resident_mb=cfg.resident_mb)
-            if split == "train" and cfg.model == "boosted_switching" and cfg.protocol == "paper":
-                gate_windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames,
-                                             cfg.subset, cfg.gate_stride_frames)
-                gate_set = SampleSet(cache, gate_windows, cfg.protocol, max_objects=cache_max_objects(cache),
-                                     resident_mb=cfg.resident_mb)
-    train_set, val_set = sets["train"], sets["val"]
+        train_set, val_set = (split_samples(cache, cfg, split) for split in TRAINING_SPLITS)
+        if cfg.model == "boosted_switching" and cfg.protocol == "paper":
+            gate_set = split_samples(cache, cfg, "train", cfg.gate_stride_frames)
     if np.unique(train_set.future_targets()).size < 2:
         raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
     with threadpool_limits(max(1, cfg.num_threads)):

@@ -53,7 +53,7 @@ from stipgraph.graphmodel.location import (
 )
 from stipgraph.graphmodel.location_model import LocationGraphModel, LocationModelConfig
 from stipgraph.graphmodel.metrics import binary_metrics
-from stipgraph.graphmodel.train import METRICS_FILE, seed_everything
+from stipgraph.graphmodel.train import METRICS_FILE, evaluate_loss, seed_everything
 
 PROTOCOL = "location"
 NODE_GEOMETRY_FIELDS = ("foot_x", "foot_y", "box_w", "box_h", "inside", "distance", "to_trapezoid_x",
@@ -411,16 +411,6 @@ def baseline_metrics(samples: LocationSampleSet) -> dict[str, Any]:
     return {"inside_now": metrics}
 
 
-@torch.inference_mode()
-def _val_loss(model: LocationGraphModel, samples: LocationSampleSet, loss_fn: LocationLoss, batch_size: int,
-              device: str) -> float:
-    model.eval()
-    total = 0.0
-    for batch in samples.batches(batch_size):
-        total += loss_fn(model(**location_inputs(batch, device)), batch).item() * len(batch["index"])
-    return total / max(len(samples), 1)
-
-
 def _score(metrics: dict[str, Any]) -> tuple[float, float]:
     auc = metrics.get("auc")
     return (-1.0 if auc is None else float(auc), float(metrics.get("accuracy") or 0.0))
@@ -494,7 +484,7 @@ def run_location_train(cfg: LocationTrainConfig) -> dict[str, Any]:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
                 optimiser.step()
                 total, batches = total + loss.item(), batches + 1
-            val_loss = _val_loss(model, val_set, loss_fn, cfg.batch_size, cfg.device)
+            val_loss = evaluate_loss(model, val_set, loss_fn, cfg.batch_size, cfg.device, inputs=location_inputs)
             prob, frame_prob = predict_location(model, val_set, cfg.batch_size)
             val = location_metrics(val_labels, prob, val_frames, frame_prob, val_onset)
             score = _score(val)

@@ -155,15 +155,13 @@ class WindowLoss:
         future = batch["future"]
         logits = out["future_logits"][:, : future.shape[1]]
         if self.switching_teacher and "hazard_logits" in out:
-            loss = logits.new_zeros(())
+            loss = self._teacher_loss(out, batch)
         elif self.onset_weight == 1.0:
             loss = F.binary_cross_entropy_with_logits(logits, future, pos_weight=self.future_pos)
         else:  # onset windows (not crossing at the last observed frame) weigh more; a target used as a weight only
             per_window = torch.where(batch["onset"], self.onset_weight, 1.0).to(logits.dtype)  # (B,)
             elements = F.binary_cross_entropy_with_logits(logits, future, pos_weight=self.future_pos, reduction="none")
             loss = (elements * per_window[:, None]).sum() / (per_window.sum() * future.shape[1])
-        if self.switching_teacher and "hazard_logits" in out:
-            loss = loss + self._teacher_loss(out, batch)
         if self.observed_weight:
             loss = loss + self.observed_weight * _masked_bce(out["observed_logits"], batch["observed"],
                                                              batch["observed_mask"], self.observed_pos)
@@ -206,12 +204,12 @@ def train_one_epoch(model, train_set: SampleSet, loss_fn: WindowLoss, optimiser,
 
 
 @torch.inference_mode()
-def evaluate_loss(model, samples: SampleSet, loss_fn: WindowLoss, batch_size: int, device: str) -> float:
-    """Mean loss over a split, weighted by batch size."""
+def evaluate_loss(model, samples, loss_fn, batch_size: int, device: str, inputs=model_inputs) -> float:
+    """Mean loss over a split, weighted by batch size; `inputs(batch, device)` picks the model's inputs."""
     model.eval()
     total = 0.0
     for batch in samples.batches(batch_size):
-        total += loss_fn(model(**model_inputs(batch, device)), batch).item() * len(batch["index"])
+        total += loss_fn(model(**inputs(batch, device)), batch).item() * len(batch["index"])
     return total / max(len(samples), 1)
 
 
@@ -355,20 +353,21 @@ def _check_resumable(last: dict[str, Any], train_dict: dict[str, Any], identity:
         raise InputError("cannot resume on another cache (dataset, mode, encoder or config hash differ)", path=path)
 
 
+def split_samples(cache, cfg: TrainConfig, split: str, stride_frames: int | None = None) -> SampleSet:
+    """The protocol windows of one split of an open cache as a SampleSet (`stride_frames`: the
+    paper windows' stride, default the run's); no window at all is an InputError."""
+    windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
+                            cfg.stride_frames if stride_frames is None else stride_frames)
+    if not windows:
+        raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
+                         f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
+    return SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache), resident_mb=cfg.resident_mb)
+
+
 def _load_sets(cfg: TrainConfig) -> tuple[SampleSet, SampleSet, dict[str, Any], float]:
     with open_cache(cfg.cache) as cache:
-        identity = cache_identity(cache)
-        fps = float(cache.fps)
-        sets = {}
-        for split in TRAINING_SPLITS:
-            windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
-                                    cfg.stride_frames)
-            if not windows:
-                raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
-                                 f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
-            sets[split] = SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache),
-                                    resident_mb=getattr(cfg, "resident_mb", None))
-    return sets["train"], sets["val"], identity, fps
+        sets = {split: split_samples(cache, cfg, split) for split in TRAINING_SPLITS}
+        return sets["train"], sets["val"], cache_identity(cache), float(cache.fps)
 
 
 def _initialise(model: torch.nn.Module, source: Path, log: _RunLog) -> None:
