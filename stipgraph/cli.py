@@ -171,7 +171,8 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
         click.option("--model", default="graph", show_default=True,
-                     help="graph, concat, gru_boxes, cnn1d, constant_velocity, boosted, boosted_switching, or location."),
+                     help="graph, concat, gru_boxes, cnn1d, constant_velocity, boosted, boosted_switching, "
+                          "or location."),
         click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default="paper", show_default=True),
         click.option("--subset", type=click.Choice(["beh", "all"]), default="beh", show_default=True,
                      help="Benchmark sample set: behaviour tracks, or with bystanders."),
@@ -204,7 +205,8 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
                      help="Hold a split's track arrays in memory when they fit in this many MB, else stream "
                           "them from the cache within it (0: always hold) [default: 1024]."),
         click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
-                     help="Any other training or ablation setting of TrainConfig, e.g. --set graph_type=fully_connected "
+                     help="Any other training or ablation setting of TrainConfig, e.g. "
+                          "--set graph_type=fully_connected "
                           "--set pedestrian_gru=false (repeatable; see docs/results.md for the switches)."),
         click.option("--trapezoid", default=None, metavar="X1,Y1,...,X4,Y4",
                      help="Location model: the image region the car covers, 4 normalised corners "

@@ -17,14 +17,9 @@ from stipgraph.errors import InputError
 from stipgraph.graphmodel.cache_reader import open_cache
 from stipgraph.graphmodel.config import SPLITS
 from stipgraph.graphmodel.evaluate import (
-    _classical_predictor,
-    _graph_predictor,
     cache_identity,
     cache_max_objects,
-    is_classical,
-    load_model,
-    model_config_from,
-    read_checkpoint,
+    load_predictor,
     read_run_config,
     run_paths,
     split_metrics,
@@ -40,15 +35,9 @@ SHARED_SETTINGS = ("protocol", "subset", "obs_frames", "stride_frames")
 def _member(checkpoint: Path, device: str, batch_size: int) -> dict[str, Any]:
     run_dir, config_path = run_paths(Path(checkpoint))
     run_config = read_run_config(config_path)
-    train_cfg = run_config["train"]
-    if is_classical(str(train_cfg.get("model"))):
-        predict = _classical_predictor(run_dir)
-        horizon = int((run_config.get("model") or {}).get("horizon_frames", train_cfg["horizon_frames"]))
-    else:
-        state, model_path = read_checkpoint(run_dir, run_config)
-        predict = _graph_predictor(load_model(state, model_path).to(device), batch_size)
-        horizon = int(model_config_from(run_config["model"], config_path).horizon_frames)
-    return {"run_dir": run_dir, "config": run_config, "train": train_cfg, "predict": predict, "horizon": horizon}
+    predict, _, _, _, horizon = load_predictor(run_dir, config_path, run_config, device, batch_size)
+    return {"run_dir": run_dir, "config": run_config, "train": run_config["train"], "predict": predict,
+            "horizon": horizon}
 
 
 def run_ensemble(cache: Path, checkpoints: Sequence[Path], split: str = "val", horizon: int | None = None,

@@ -314,6 +314,24 @@ def _classical_predictor(run_dir: Path) -> Predictor:
     return predict
 
 
+def load_predictor(run_dir: Path, config_path: Path, run_config: dict[str, Any], device: str,
+                   batch_size: int) -> tuple[Predictor, dict | None, Path, Path, int]:
+    """A run's predictor (samples, horizon) -> (W, K) logits, its checkpoint dict (None for a
+    classical run), the file it was read from, the file its calibration is keyed to, and its horizon."""
+    train_cfg = run_config["train"]
+    if is_classical(str(train_cfg.get("model"))):
+        fingerprint = run_dir / getattr(classical_module(), "ESTIMATOR_FILE", CONFIG_FILE)
+        if not fingerprint.is_file():
+            raise InputError("missing; is this a classical run directory written by `stipgraph train`?",
+                             path=fingerprint)
+        horizon = int((run_config.get("model") or {}).get("horizon_frames", train_cfg["horizon_frames"]))
+        return _classical_predictor(run_dir), None, config_path, fingerprint, horizon
+    state, model_path = read_checkpoint(run_dir, run_config)
+    predict = _graph_predictor(load_model(state, model_path).to(device), batch_size)
+    horizon = int(model_config_from(run_config["model"], config_path).horizon_frames)
+    return predict, state, model_path, model_path, horizon
+
+
 def _with_calibration(result: dict[str, Any], protocol: str, samples: SampleSet, logits: np.ndarray,
                       temperature: float | None) -> None:
     labels = split_targets(protocol, samples, logits.shape[1])
@@ -341,19 +359,8 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
     run_dir, config_path = run_paths(Path(cfg.checkpoint))
     run_config = read_run_config(config_path)
     train_cfg = run_config["train"]
-    classical = is_classical(str(train_cfg.get("model")))
-    if classical:
-        state, model_path, predict = None, config_path, _classical_predictor(run_dir)
-        fingerprint = run_dir / getattr(classical_module(), "ESTIMATOR_FILE", CONFIG_FILE)
-        if not fingerprint.is_file():
-            raise InputError("missing; is this a classical run directory written by `stipgraph train`?",
-                             path=fingerprint)
-        model_horizon = int((run_config.get("model") or {}).get("horizon_frames", train_cfg["horizon_frames"]))
-    else:
-        state, model_path = read_checkpoint(run_dir, run_config)
-        model = load_model(state, model_path).to(cfg.device)
-        predict, fingerprint = _graph_predictor(model, cfg.batch_size), model_path
-        model_horizon = int(model_config_from(run_config["model"], config_path).horizon_frames)
+    predict, state, model_path, fingerprint, model_horizon = load_predictor(run_dir, config_path, run_config,
+                                                                            cfg.device, cfg.batch_size)
     trained_on = run_config.get("cache") or {}
     protocol = cfg.protocol or train_cfg["protocol"]
     subset = cfg.subset or train_cfg["subset"]

@@ -1,8 +1,9 @@
 """A feature cache and protocol windows -> batched model inputs and (separately) targets.
 
 Each track a window needs is read from the cache and held in memory (objects stay ragged), all of
-a split at once when it fits the memory budget, else through a bounded store; a batch gathers the observed frames of its windows and pads objects to N, the largest object
-count of any frame of the loaded tracks. Inputs come only from feature arrays and boxes: no
+a split at once when it fits the memory budget, else through a bounded store; a batch gathers the
+observed frames of its windows and pads objects to N, the largest object count of any frame of
+the loaded tracks. Inputs come only from feature arrays and boxes: no
 label, track kind or per-track attribute ever enters an input tensor.
 """
 
