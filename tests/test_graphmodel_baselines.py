@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 from types import SimpleNamespace
 
+import joblib
 import numpy as np
 import pytest
 import torch
@@ -284,7 +285,7 @@ def test_boosted_switching_learns_a_planted_two_state_rule():
     assert prob.shape == (300, horizon)
     accuracy = ((prob > 0.5) == test_set.future).mean()
     assert accuracy > 0.9, accuracy  # chance about 0.5; the box alone cannot tell crossing now
-    gate = fitted["gate"].predict_proba(baselines.switching_features(test_set))[:, 1]
+    gate = baselines.recognised(fitted, test_set)
     assert ((gate > 0.5) == test_set.observed[:, -1]).mean() > 0.95
 
 
@@ -292,9 +293,9 @@ def test_boosted_switching_fits_its_recogniser_on_denser_train_windows(tiny_cach
     seen = {}
     original = baselines.fit_switching
 
-    def recording(samples, protocol, horizon, seed, gate_samples=None):
-        seen["experts"], seen["gate"] = samples, gate_samples
-        return original(samples, protocol, horizon, seed, gate_samples)
+    def recording(samples, protocol, horizon, seed, gate_samples=None, gate_bags=1):
+        seen["experts"], seen["gate"], seen["bags"] = samples, gate_samples, gate_bags
+        return original(samples, protocol, horizon, seed, gate_samples, gate_bags)
 
     monkeypatch.setattr(baselines, "fit_switching", recording)
     cfg = TrainConfig(cache=tiny_cache, out=tmp_path / "run", model="boosted_switching", obs_frames=10,
@@ -304,3 +305,57 @@ def test_boosted_switching_fits_its_recogniser_on_denser_train_windows(tiny_cach
     with open_cache(tiny_cache) as cache:
         train_videos = {row["video"] for row in cache.rows("train")}
     assert {w.video for w in seen["gate"].windows} <= train_videos  # the recogniser never sees val
+    assert seen["bags"] == cfg.gate_bags
+    fitted = joblib.load(tmp_path / "run" / "model.joblib")
+    assert len(fitted["estimator"]["gate"]) == cfg.gate_bags
+    fitted["estimator"]["gate"] = fitted["estimator"]["gate"][0]  # as an older version stored it
+    joblib.dump(fitted, tmp_path / "run" / "model.joblib")
+    from stipgraph.errors import InputError
+
+    with pytest.raises(InputError, match="older stipgraph"):
+        baselines.predict_classical(tmp_path / "run", seen["experts"])
+
+
+def pinhole_boxes(lateral_m, depth_m, person_m=1.7, focal=0.8):
+    """Image-normalised boxes (1, T, 4) of a person at lateral offsets and depths (metres) per frame."""
+    lateral_m, depth_m = np.broadcast_arrays(np.asarray(lateral_m, float), np.asarray(depth_m, float))
+    cx, height = 0.5 + focal * lateral_m / depth_m, focal * person_m / depth_m
+    width, cy = height / 3, 0.55 * np.ones_like(cx)
+    return np.stack([cx - width / 2, cy - height / 2, cx + width / 2, cy + height / 2], axis=-1)[None]
+
+
+def test_ego_lateral_motion_removes_the_drift_of_driving_forward():
+    frames = np.arange(30)
+    walking_m = 0.05  # metres per frame, 1.5 m/s at 30 fps
+    still = baselines.ego_lateral_features(pinhole_boxes(3.0, 30.0 - 0.4 * frames))  # car at 12 m/s, person still
+    walk = baselines.ego_lateral_features(pinhole_boxes(3.0 - walking_m * frames, 20.0))  # car stopped, person walks
+    both = baselines.ego_lateral_features(pinhole_boxes(3.0 - walking_m * frames, 30.0 - 0.2 * frames))  # 6 m/s
+    lags = len(baselines.EGO_LATERAL_LAGS)
+    speed = slice(0, 3 * lags, 3)  # the per-lag speeds, in person heights per frame
+    expected = -walking_m / 1.7
+    np.testing.assert_allclose(walk[0, speed], expected, rtol=1e-6)
+    assert np.abs(still[0, speed]).max() < 0.05 * abs(expected)
+    np.testing.assert_allclose(both[0, speed], expected, rtol=0.15)  # the scale changes over the longer lags
+    np.testing.assert_allclose(both[0, speed][:2], expected, rtol=0.03)
+    raw = baselines._centre_size(pinhole_boxes(3.0, 30.0 - 0.4 * frames))[0]
+    assert (raw[-1, 0] - raw[-2, 0]) / raw[-1, 3] > 0.5 * abs(expected)  # uncompensated, a still person drifts
+    assert walk[0, 3 * lags + 1] > 0  # toward the centre line, summed over the window
+    assert still.shape == (1, 3 * lags + 3)
+
+
+def test_recogniser_bags_resample_videos_and_average():
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(600, 3))
+    labels = (features[:, 0] + 0.3 * rng.normal(size=600) > 0).astype(np.int64)
+    videos = np.repeat([f"v{i}" for i in range(20)], 30)
+    bags = baselines.fit_recogniser(features, labels, videos, seed=0, bags=3)
+    again = baselines.fit_recogniser(features, labels, videos, seed=0, bags=3)
+    assert len(bags) == 3
+    probe = rng.normal(size=(50, 3))
+    outputs = [bag.predict_proba(probe)[:, 1] for bag in bags]
+    assert not np.allclose(outputs[0], outputs[1])  # different bootstrap samples
+    for first, second in zip(bags, again):
+        np.testing.assert_array_equal(first.predict_proba(probe), second.predict_proba(probe))  # seeded
+    assert ((np.mean(outputs, axis=0) > 0.5) == (probe[:, 0] > 0)).mean() > 0.85
+    single = baselines.fit_recogniser(features, labels, np.repeat("v", 600), seed=0, bags=2)
+    assert len(single) == 2  # one video: every bootstrap holds it, the fit still runs

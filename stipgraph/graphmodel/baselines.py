@@ -21,7 +21,10 @@ mode; no label, track kind or track attribute is an input.
   g * stay + (1 - g) * start. The crossing state at the last observed frame is a target: it
   chooses which windows fit which expert and trains the recogniser, never an input. Under the
   paper protocol the recogniser is fitted on train windows at `gate_stride_frames` (default 3,
-  denser than the experts' `stride_frames`).
+  denser than the experts' `stride_frames`). The recogniser also reads the pedestrian's lateral
+  motion with the ego vehicle's forward motion taken out (`ego_lateral_features`), and is the
+  mean of `gate_bags` (default 5) estimators, each fitted on a bootstrap sample of the train
+  videos.
 
 Fitted estimators are stored with joblib in `model.joblib`; `model.pt` beside it holds only the
 run config (an empty state_dict) so run directories look the same to every reader.
@@ -144,6 +147,42 @@ def switching_features(samples) -> np.ndarray:
     return np.concatenate([motion_features(window_boxes(samples)), context_features(samples)], axis=1)
 
 
+EGO_LATERAL_LAGS = (1, 5, 10, 20, 29)  # boosted_switching recogniser: lags of the ego-compensated lateral motion
+
+
+def ego_lateral_features(boxes: np.ndarray) -> np.ndarray:
+    """The pedestrian's own sideways motion (W, 3 * len(EGO_LATERAL_LAGS) + 3), per person height.
+
+    Driving forward, a standing pedestrian's box drifts away from the image centre in
+    proportion to its offset from it and the box's growth: d cx = (cx - 1/2) d log h. What is
+    left after removing that drift, divided by the box height (a metric scale), is the walking
+    speed across the view. Per lag: that speed, its component toward the image's vertical centre
+    line, and its size; then the same summed frame by frame over the whole window.
+    """
+    described = _centre_size(boxes)  # (W, T, 4)
+    height = np.clip(described[..., 3], 1e-3, None)
+    log_height, offset = np.log(height), described[..., 0] - 0.5
+    toward_centre = -np.sign(offset[:, -1])
+    columns = []
+    for lag in EGO_LATERAL_LAGS:
+        lag = max(1, min(lag, boxes.shape[1] - 1))
+        if boxes.shape[1] < 2:
+            speed = np.zeros(len(boxes))
+        else:
+            drift = (offset[:, -1] + offset[:, -1 - lag]) / 2 * (log_height[:, -1] - log_height[:, -1 - lag])
+            speed = (described[:, -1, 0] - described[:, -1 - lag, 0] - drift) / lag / height[:, -1]
+        columns += [speed, toward_centre * speed, np.abs(speed)]
+    steps = (np.diff(described[..., 0], axis=1)
+             - (offset[:, 1:] + offset[:, :-1]) / 2 * np.diff(log_height, axis=1)) / height[:, 1:]  # (W, T-1)
+    columns += [steps.sum(axis=1), toward_centre * steps.sum(axis=1), np.abs(steps).sum(axis=1)]
+    return np.stack(columns, axis=1)
+
+
+def recogniser_features(samples) -> np.ndarray:
+    """Window features (W, F) of the `boosted_switching` recogniser: the experts' and the ego-compensated lateral motion."""
+    return np.concatenate([switching_features(samples), ego_lateral_features(window_boxes(samples))], axis=1)
+
+
 def per_offset_rows(features: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """(W, F) window features -> (W * n_offsets, F + 1) rows, the offset appended, window-major."""
     repeated = np.repeat(features, len(offsets), axis=0)
@@ -156,10 +195,30 @@ def crossing_now(samples) -> tuple[np.ndarray, np.ndarray]:
     return observed[:, -1].astype(np.int64), known[:, -1].astype(bool)
 
 
-def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=None) -> dict[str, Any]:
-    """The three estimators of `boosted_switching` fitted on a training sample set; the recogniser
+def fit_recogniser(features: np.ndarray, labels: np.ndarray, videos: np.ndarray, seed: int, bags: int) -> list:
+    """`bags` estimators of crossing now, each on a bootstrap sample of the videos (a video drawn
+    k times weighs k); windows of one video are alike, so resampling videos is what varies the fit."""
+    if bags == 1:
+        return [make_estimator("boosted", seed).fit(features, labels)]
+    rng = np.random.default_rng(seed)
+    names, index = np.unique(videos, return_inverse=True)
+    estimators = []
+    for bag in range(bags):
+        weight = np.bincount(rng.integers(0, len(names), len(names)), minlength=len(names))[index].astype(np.float64)
+        chosen = weight > 0
+        if np.unique(labels[chosen]).size < 2:  # a bootstrap with one class: use every video once
+            chosen, weight = np.ones(len(labels), bool), np.ones(len(labels))
+        estimators.append(make_estimator("boosted", seed + bag).fit(features[chosen], labels[chosen],
+                                                                    sample_weight=weight[chosen]))
+    return estimators
+
+
+def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=None,
+                  gate_bags: int = 1) -> dict[str, Any]:
+    """The estimators of `boosted_switching` fitted on a training sample set; the recogniser
     on `gate_samples` when given (denser windows of the same split: it needs only each window's
-    features and last observed label, so more windows are cheap and help it)."""
+    features and last observed label, so more windows are cheap and help it), as a list of
+    `gate_bags` bootstrap fits."""
     offsets = future_offsets(protocol, horizon)
     features = switching_features(samples)  # (W, F)
     rows = per_offset_rows(features, offsets)
@@ -167,12 +226,12 @@ def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=
     now, known = crossing_now(samples)
     crossing = known & (now == 1)  # unknown states (bystanders) are not crossing: their label is 0
     fitted: dict[str, Any] = {}
-    gate_features, gate_now, gate_known = features, now, known
-    if gate_samples is not None:
-        gate_features = switching_features(gate_samples)
-        gate_now, gate_known = crossing_now(gate_samples)
+    gate_source = samples if gate_samples is None else gate_samples
+    gate_now, gate_known = crossing_now(gate_source)
     if np.unique(gate_now[gate_known]).size == 2:
-        fitted["gate"] = make_estimator("boosted", seed).fit(gate_features[gate_known], gate_now[gate_known])
+        videos = np.array([window.video for window in gate_source.windows])[gate_known]
+        fitted["gate"] = fit_recogniser(recogniser_features(gate_source)[gate_known], gate_now[gate_known], videos,
+                                        seed, gate_bags)
     for name, windows in (("start", ~crossing), ("stay", crossing)):
         chosen = np.repeat(windows, len(offsets))
         values = targets[chosen]
@@ -185,13 +244,21 @@ def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=
     return fitted
 
 
+def recognised(fitted: dict[str, Any], samples) -> np.ndarray:
+    """(W,) probability of crossing at the last observed frame: the mean of the recogniser's bags."""
+    gates = fitted.get("gate")
+    if gates is None:
+        return np.zeros(len(samples.windows))
+    features = recogniser_features(samples)
+    return np.mean([gate.predict_proba(features)[:, 1] for gate in gates], axis=0)
+
+
 def switching_probabilities(fitted: dict[str, Any], samples, protocol: str, horizon: int) -> np.ndarray:
     """(W, n_offsets) probabilities g * stay + (1 - g) * start of a fitted `boosted_switching`."""
     offsets = future_offsets(protocol, horizon)
     features = switching_features(samples)
     rows = per_offset_rows(features, offsets)
-    gate = fitted.get("gate")
-    g = gate.predict_proba(features)[:, 1] if gate is not None else np.zeros(len(features))
+    g = recognised(fitted, samples)
 
     def expert(name: str) -> np.ndarray:
         model = fitted[name]
@@ -278,7 +345,8 @@ def run_classical(cfg: TrainConfig) -> dict[str, Any]:
         raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
     with threadpool_limits(max(1, cfg.num_threads)):
         if cfg.model == "boosted_switching":
-            estimator: Any = fit_switching(train_set, cfg.protocol, cfg.horizon_frames, cfg.seed, gate_set)
+            estimator: Any = fit_switching(train_set, cfg.protocol, cfg.horizon_frames, cfg.seed, gate_set,
+                                           cfg.gate_bags)
         else:
             rows, offsets = design_matrix(cfg.model, train_set, cfg.protocol, cfg.horizon_frames)
             estimator = make_estimator(cfg.model, cfg.seed).fit(rows, row_targets(train_set, cfg.protocol,
@@ -328,6 +396,9 @@ def predict_classical(run_dir: str | Path, samples, horizon_frames: int | None =
     if not path.is_file():
         raise InputError("missing; is this a classical run directory written by `stipgraph train`?", path=path)
     fitted = joblib.load(path)
+    if fitted.get("model") == "boosted_switching" and not isinstance(fitted["estimator"].get("gate", []), list):
+        raise InputError("a boosted_switching run fitted by an older stipgraph (one recogniser); train it again",
+                         path=path)
     if samples.protocol != fitted["protocol"]:
         fitted = dict(fitted, protocol=samples.protocol)
     return probabilities(fitted, samples, horizon_frames)

@@ -232,6 +232,7 @@ class TrainConfig:
     onset_weight: float = 1.0  # future loss weight of onset windows (not crossing at the last observed frame)
     switching_loss: str = "mixed"  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
     gate_stride_frames: int = 3  # boosted_switching, paper protocol: stride of the train windows fitting its recogniser
+    gate_bags: int = 5  # boosted_switching: recogniser estimators, each on a bootstrap sample of the train videos
     grad_clip: float = 5.0
     patience: int = 5  # early stopping: epochs without a better val score (0: never stop early)
     lr_schedule: str = "cosine"  # cosine | plateau | none
@@ -254,7 +255,7 @@ class TrainConfig:
         horizon = 1 if self.protocol == "benchmark" else self.horizon_frames
         for name, value in (("obs_frames", obs), ("horizon_frames", horizon), ("stride_frames", self.stride_frames),
                             ("epochs", self.epochs), ("batch_size", self.batch_size),
-                            ("gate_stride_frames", self.gate_stride_frames)):
+                            ("gate_stride_frames", self.gate_stride_frames), ("gate_bags", self.gate_bags)):
             if value < 1:
                 raise ValueError(f"{name} must be positive, not {value}")
         _check_choice("switching_loss", self.switching_loss, SWITCHING_LOSSES)
