@@ -179,7 +179,8 @@ def ego_lateral_features(boxes: np.ndarray) -> np.ndarray:
 
 
 def recogniser_features(samples) -> np.ndarray:
-    """Window features (W, F) of the `boosted_switching` recogniser: the experts' and the ego-compensated lateral motion."""
+    """Window features (W, F) of the `boosted_switching` recogniser: the experts' features and the
+    ego-compensated lateral motion."""
     return np.concatenate([switching_features(samples), ego_lateral_features(window_boxes(samples))], axis=1)
 
 
