@@ -25,30 +25,17 @@ from stipgraph.graphmodel.model import (
 )
 from stipgraph.graphmodel.samples import context_spatial_vectors
 
+from model_inputs import random_model_inputs, small_model_config
+
 torch.set_num_threads(2)
 
 
 def inputs(batch=3, frames=5, n_objects=4, dims=(6, 4, 5), seed=0, n_classes=3):
-    generator = torch.Generator().manual_seed(seed)
-    dp, dc, do = dims
-    mask = torch.rand(batch, frames, n_objects, generator=generator) > 0.4
-    mask[:, :, :2] = True
-    return {
-        "pedestrian": torch.randn(batch, frames, dp, generator=generator),
-        "context": torch.randn(batch, frames, dc, generator=generator),
-        "objects": torch.randn(batch, frames, n_objects, do, generator=generator),
-        "spatial": torch.randn(batch, frames, n_objects, 8, generator=generator),
-        "object_mask": mask,
-        "context_spatial": torch.randn(batch, frames, 8, generator=generator),
-        "object_class": torch.randint(0, n_classes, (batch, frames, n_objects), generator=generator),
-    }
+    return random_model_inputs(batch, frames, n_objects, dims, seed, present_objects=2, object_classes=n_classes)
 
 
 def config(**kwargs) -> ModelConfig:
-    base = dict(pedestrian_dim=6, context_dim=4, object_dim=5, hidden_size=16, edge_dim=8, horizon_frames=7,
-                dropout=0.0, n_object_classes=3)
-    base.update(kwargs)
-    return ModelConfig(**base)
+    return small_model_config(**{"n_object_classes": 3, **kwargs})
 
 
 def model_of(seed=0, **kwargs) -> GraphIntentModel:

@@ -17,34 +17,22 @@ from torch.nn import functional as F
 from stipgraph.graphmodel import baselines
 from stipgraph.graphmodel.cache_reader import open_cache
 from stipgraph.graphmodel import evaluate
-from stipgraph.graphmodel.config import AUX_NAMES, CLASSICAL_MODELS, NEURAL_MODELS, EvalConfig, ModelConfig, TrainConfig
+from stipgraph.graphmodel.config import AUX_NAMES, CLASSICAL_MODELS, NEURAL_MODELS, EvalConfig, TrainConfig
 from stipgraph.graphmodel.evaluate import split_metrics, split_windows
 from stipgraph.graphmodel.model import CONTRACT_KEYS, build_model
 from stipgraph.graphmodel.samples import INPUT_KEYS, SampleSet, context_spatial_vectors
 from stipgraph.graphmodel.train import METRIC_COLUMNS
 
+from model_inputs import random_model_inputs, small_model_config
+
 torch.set_num_threads(2)
 
 
 def random_inputs(batch=4, frames=6, n_objects=3, dims=(6, 4, 5), seed=0):
-    generator = torch.Generator().manual_seed(seed)
-    dp, dc, do = dims
-    mask = torch.rand(batch, frames, n_objects, generator=generator) > 0.3
-    return {
-        "pedestrian": torch.randn(batch, frames, dp, generator=generator),
-        "context": torch.randn(batch, frames, dc, generator=generator),
-        "objects": torch.randn(batch, frames, n_objects, do, generator=generator),
-        "spatial": torch.randn(batch, frames, n_objects, 8, generator=generator),
-        "object_mask": mask,
-        "context_spatial": torch.randn(batch, frames, 8, generator=generator),
-        "object_class": torch.zeros(batch, frames, n_objects, dtype=torch.long),
-    }
+    return random_model_inputs(batch, frames, n_objects, dims, seed, absent_above=0.3, object_classes=0)
 
 
-def small_config(**kwargs) -> ModelConfig:
-    base = dict(pedestrian_dim=6, context_dim=4, object_dim=5, hidden_size=16, edge_dim=8, horizon_frames=7, dropout=0.0)
-    base.update(kwargs)
-    return ModelConfig(**base)
+small_config = small_model_config
 
 
 @pytest.mark.parametrize("name", NEURAL_MODELS)

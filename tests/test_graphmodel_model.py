@@ -7,31 +7,18 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.config import ModelConfig
 from stipgraph.graphmodel.model import OUTPUT_KEYS, GraphIntentModel, build_adjacency, normalise_adjacency
+
+from model_inputs import random_model_inputs, small_model_config
 
 torch.set_num_threads(2)
 
 
 def random_inputs(batch=3, frames=5, n_objects=4, dims=(6, 4, 5), seed=0):
-    generator = torch.Generator().manual_seed(seed)
-    dp, dc, do = dims
-    mask = torch.rand(batch, frames, n_objects, generator=generator) > 0.4
-    mask[:, :, 0] = True
-    return {
-        "pedestrian": torch.randn(batch, frames, dp, generator=generator),
-        "context": torch.randn(batch, frames, dc, generator=generator),
-        "objects": torch.randn(batch, frames, n_objects, do, generator=generator),
-        "spatial": torch.randn(batch, frames, n_objects, 8, generator=generator),
-        "object_mask": mask,
-        "context_spatial": torch.randn(batch, frames, 8, generator=generator),
-    }
+    return random_model_inputs(batch, frames, n_objects, dims, seed, present_objects=1)
 
 
-def small_config(**kwargs):
-    base = dict(pedestrian_dim=6, context_dim=4, object_dim=5, hidden_size=16, edge_dim=8, horizon_frames=7, dropout=0.0)
-    base.update(kwargs)
-    return ModelConfig(**base)
+small_config = small_model_config
 
 
 def test_adjacency_matches_paper_formula():
