@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import train
+from stipgraph.graphmodel import evaluate, train
 from stipgraph.graphmodel.cache_reader import open_cache
 from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.evaluate import load_model, split_windows
@@ -112,8 +112,9 @@ def test_no_train_windows_is_an_input_error(tiny_cache, tmp_path):
 
 
 def test_empty_val_is_an_input_error(tiny_cache, tmp_path, monkeypatch):
-    real = train.split_windows
-    monkeypatch.setattr(train, "split_windows", lambda cache, split, *a: [] if split == "val" else real(cache, split, *a))
+    real = evaluate.split_windows  # train builds its sample sets through evaluate.split_sample_set
+    monkeypatch.setattr(evaluate, "split_windows",
+                        lambda cache, split, *a: [] if split == "val" else real(cache, split, *a))
     with pytest.raises(InputError, match="'val'"):
         train.run(small_config(tiny_cache, tmp_path))
 

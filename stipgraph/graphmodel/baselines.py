@@ -178,10 +178,11 @@ def ego_lateral_features(boxes: np.ndarray) -> np.ndarray:
     return np.stack(columns, axis=1)
 
 
-def recogniser_features(samples) -> np.ndarray:
-    """Window features (W, F) of the `boosted_switching` recogniser: the experts' features and the
-    ego-compensated lateral motion."""
-    return np.concatenate([switching_features(samples), ego_lateral_features(window_boxes(samples))], axis=1)
+def recogniser_features(samples, features: np.ndarray | None = None) -> np.ndarray:
+    """Window features (W, F) of the `boosted_switching` recogniser: the experts' features (pass
+    them as `features` when already computed) and the ego-compensated lateral motion."""
+    features = switching_features(samples) if features is None else features
+    return np.concatenate([features, ego_lateral_features(window_boxes(samples))], axis=1)
 
 
 def per_offset_rows(features: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -231,8 +232,8 @@ def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=
     gate_now, gate_known = crossing_now(gate_source)
     if np.unique(gate_now[gate_known]).size == 2:
         videos = np.array([window.video for window in gate_source.windows])[gate_known]
-        fitted["gate"] = fit_recogniser(recogniser_features(gate_source)[gate_known], gate_now[gate_known], videos,
-                                        seed, gate_bags)
+        gate_features = recogniser_features(gate_source, features if gate_samples is None else None)
+        fitted["gate"] = fit_recogniser(gate_features[gate_known], gate_now[gate_known], videos, seed, gate_bags)
     for name, windows in (("start", ~crossing), ("stay", crossing)):
         chosen = np.repeat(windows, len(offsets))
         values = targets[chosen]
@@ -245,12 +246,13 @@ def fit_switching(samples, protocol: str, horizon: int, seed: int, gate_samples=
     return fitted
 
 
-def recognised(fitted: dict[str, Any], samples) -> np.ndarray:
-    """(W,) probability of crossing at the last observed frame: the mean of the recogniser's bags."""
+def recognised(fitted: dict[str, Any], samples, features: np.ndarray | None = None) -> np.ndarray:
+    """(W,) probability of crossing at the last observed frame: the mean of the recogniser's bags
+    (`features`: the window's `switching_features`, when already computed)."""
     gates = fitted.get("gate")
     if gates is None:
         return np.zeros(len(samples.windows))
-    features = recogniser_features(samples)
+    features = recogniser_features(samples, features)
     return np.mean([gate.predict_proba(features)[:, 1] for gate in gates], axis=0)
 
 
@@ -259,7 +261,7 @@ def switching_probabilities(fitted: dict[str, Any], samples, protocol: str, hori
     offsets = future_offsets(protocol, horizon)
     features = switching_features(samples)
     rows = per_offset_rows(features, offsets)
-    g = recognised(fitted, samples)
+    g = recognised(fitted, samples, features)
 
     def expert(name: str) -> np.ndarray:
         model = fitted[name]

@@ -24,6 +24,9 @@ SWITCHING_LOSSES = ("mixed", "teacher")
 SPLITS = ("train", "val", "test")
 ADJACENCY_NORMS = ("none", "row")
 DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16}
+RESIDENT_MB = 1024.0
+"""Default memory budget for track arrays: a split whose tracks fit is held whole; a larger one
+streams from the cache through a bounded least-recently-used store (`samples.SampleSet`)."""
 AUX_NAMES = ("action", "look", "nod", "hand_gesture", "reaction")
 """Auxiliary behaviour targets, binarised: walking, looking, nodding, any gesture, any reaction."""
 
@@ -238,7 +241,7 @@ class TrainConfig:
     lr_schedule: str = "cosine"  # cosine | plateau | none
     min_lr: float = 0.0
     resume: bool = False  # continue RUN/last.pt
-    resident_mb: float = 1024.0  # hold a split's tracks when they fit, else stream them (samples.SampleSet)
+    resident_mb: float = RESIDENT_MB  # hold a split's tracks when they fit, else stream them (samples.SampleSet)
     device: str = "cpu"
     num_threads: int = 2
     progress: bool = True
@@ -296,7 +299,7 @@ class EvalConfig:
     stride_frames: int | None = None  # None: the run's (paper windows)
     json_out: Path | None = None
     reliability_out: Path | None = None  # reliability diagram PNG, before/after calibration
-    resident_mb: float = 1024.0  # see TrainConfig
+    resident_mb: float = RESIDENT_MB  # see TrainConfig
     batch_size: int = 256
     device: str = "cpu"
     num_threads: int = 2

@@ -15,18 +15,16 @@ import torch
 
 from stipgraph.errors import InputError
 from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.config import SPLITS
+from stipgraph.graphmodel.config import RESIDENT_MB, SPLITS
 from stipgraph.graphmodel.evaluate import (
     cache_identity,
-    cache_max_objects,
     load_predictor,
     read_run_config,
     run_paths,
     split_metrics,
-    split_windows,
+    split_sample_set,
     write_json_atomic,
 )
-from stipgraph.graphmodel.samples import SampleSet
 
 SHARED_SETTINGS = ("protocol", "subset", "obs_frames", "stride_frames")
 """Training settings every member must share, so they score the same windows."""
@@ -69,11 +67,7 @@ def run_ensemble(cache: Path, checkpoints: Sequence[Path], split: str = "val", h
                 if found.get(key) != expected:
                     raise InputError(f"cache {key} is {found.get(key)!r} but {member['run_dir']} was trained on "
                                      f"{expected!r}", path=cache)
-        windows = split_windows(opened, split, protocol, obs, horizon, subset, stride)
-        if not windows:
-            raise InputError(f"no {protocol} windows (obs {obs}, horizon {horizon}, subset {subset}) in split "
-                             f"{split!r}", path=cache)
-        samples = SampleSet(opened, windows, protocol, max_objects=cache_max_objects(opened))
+        samples = split_sample_set(opened, split, protocol, obs, horizon, subset, stride, RESIDENT_MB, cache)
     probabilities = [1.0 / (1.0 + np.exp(-np.asarray(m["predict"](samples, horizon), dtype=np.float64)))
                      for m in members]
     mean = np.mean(probabilities, axis=0)  # (W, K)

@@ -143,6 +143,16 @@ def split_windows(cache, split: str, protocol: str, obs_frames: int, horizon_fra
     return make_windows(tracks, protocol, obs_frames, horizon_frames, subset=subset, stride_frames=stride_frames)
 
 
+def split_sample_set(cache, split: str, protocol: str, obs_frames: int, horizon_frames: int, subset: str,
+                     stride_frames: int, resident_mb: float | None, path: Path) -> SampleSet:
+    """The protocol windows of one split as a SampleSet; no window at all is an InputError naming `path`."""
+    windows = split_windows(cache, split, protocol, obs_frames, horizon_frames, subset, stride_frames)
+    if not windows:
+        raise InputError(f"no {protocol} windows (obs {obs_frames}, horizon {horizon_frames}, subset {subset}) "
+                         f"in split {split!r}", path=path)
+    return SampleSet(cache, windows, protocol, max_objects=cache_max_objects(cache), resident_mb=resident_mb)
+
+
 def model_inputs(batch: dict[str, torch.Tensor], device: torch.device | str) -> dict[str, torch.Tensor]:
     """The input tensors of a batch (INPUT_KEYS only), on `device`."""
     return {key: batch[key].to(device) for key in INPUT_KEYS}
@@ -384,12 +394,8 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
                 raise InputError(f"cache {key} is {found.get(key)!r} but the checkpoint was trained on {expected!r} "
                                  f"({config_path.name}, {model_path.name})", path=cfg.cache)
         fps = float(cache.fps)
-        windows = split_windows(cache, cfg.split, protocol, obs_frames, horizon, subset, stride)
-        if not windows:
-            raise InputError(f"no {protocol} windows (obs {obs_frames}, horizon {horizon}, subset {subset}) "
-                             f"in split {cfg.split!r}", path=cfg.cache)
-        samples = SampleSet(cache, windows, protocol, max_objects=cache_max_objects(cache),
-                            resident_mb=cfg.resident_mb)
+        samples = split_sample_set(cache, cfg.split, protocol, obs_frames, horizon, subset, stride, cfg.resident_mb,
+                                   cfg.cache)
         logits = predict(samples, horizon)
         calibration = _current_calibration(run_dir, fingerprint)
         if calibration is None:

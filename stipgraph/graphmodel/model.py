@@ -119,6 +119,13 @@ def masked_pool(values: torch.Tensor, mask_f: torch.Tensor) -> tuple[torch.Tenso
     return mean, torch.where(count > 0, peak, torch.zeros_like(peak))
 
 
+def _log_survival(hazard_logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log probabilities (B, K) of no start yet and of no stop yet by each future step, from the
+    per-step start and stop hazard logits (B, K, 2)."""
+    return (torch.cumsum(-F.softplus(hazard_logits[..., 0]), dim=1),
+            torch.cumsum(-F.softplus(hazard_logits[..., 1]), dim=1))
+
+
 def switching_logits(now_logit: torch.Tensor, hazard_logits: torch.Tensor) -> torch.Tensor:
     """Future crossing logits (B, K) of a two-state process: crossing now, then per-step hazards.
 
@@ -126,8 +133,8 @@ def switching_logits(now_logit: torch.Tensor, hazard_logits: torch.Tensor) -> to
     step, the logits of starting to cross (if not crossing) and of stopping (if crossing).
     p_k = s * prod_{j<=k} (1 - stop_j) + (1 - s) * (1 - prod_{j<=k} (1 - start_j)).
     """
-    keep_out = torch.cumsum(-F.softplus(hazard_logits[..., 0]), dim=1).exp()  # (B, K): no start yet
-    keep_in = torch.cumsum(-F.softplus(hazard_logits[..., 1]), dim=1).exp()  # (B, K): no stop yet
+    log_out, log_in = _log_survival(hazard_logits)
+    keep_out, keep_in = log_out.exp(), log_in.exp()  # (B, K): no start yet, no stop yet
     crossing = torch.sigmoid(now_logit)  # (B, 1)
     prob = crossing * keep_in + (1.0 - crossing) * (1.0 - keep_out)  # (B, K)
     prob = prob.clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
@@ -137,8 +144,7 @@ def switching_logits(now_logit: torch.Tensor, hazard_logits: torch.Tensor) -> to
 def switching_branch_logits(hazard_logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Logits (B, K) of the two branches of `switching_logits`: crossing by step k having started
     out not crossing (1 - prod (1 - start_j)), and still crossing having started out crossing."""
-    log_out = torch.cumsum(-F.softplus(hazard_logits[..., 0]), dim=1)  # (B, K): log P(no start yet)
-    log_in = torch.cumsum(-F.softplus(hazard_logits[..., 1]), dim=1)  # (B, K): log P(no stop yet)
+    log_out, log_in = _log_survival(hazard_logits)  # (B, K) each
     started = (-torch.expm1(log_out)).clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
     stayed = log_in.exp().clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
     return torch.log(started) - torch.log1p(-started), torch.log(stayed) - torch.log1p(-stayed)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from stipgraph.extract.spatial import spatial_vector
-from stipgraph.graphmodel.config import AUX_NAMES
+from stipgraph.graphmodel.config import AUX_NAMES, RESIDENT_MB
 from stipgraph.graphmodel.windows import PROTOCOLS, Window
 
 INPUT_KEYS = ("pedestrian", "context", "objects", "spatial", "object_mask", "context_spatial", "object_class")
@@ -94,11 +94,6 @@ def load_track_samples(cache, video: str, track: str, context: np.ndarray) -> Tr
         cross=cross,
         aux=binarise_behaviour(labels, length),
     )
-
-
-RESIDENT_MB = 1024.0
-"""Default memory budget for track arrays: a split whose tracks fit is held whole; a larger one
-streams from the cache through a bounded least-recently-used store."""
 
 
 def _mean_std(rows: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:

@@ -47,7 +47,6 @@ from stipgraph.graphmodel.evaluate import (
     CONFIG_FILE,
     build_model,
     cache_identity,
-    cache_max_objects,
     classical_module,
     fit_run_calibration,
     is_classical,
@@ -56,7 +55,7 @@ from stipgraph.graphmodel.evaluate import (
     predict_probabilities,
     save_torch_atomic,
     split_metrics,
-    split_windows,
+    split_sample_set,
     write_bytes_atomic,
     write_json_atomic,
 )
@@ -356,12 +355,8 @@ def _check_resumable(last: dict[str, Any], train_dict: dict[str, Any], identity:
 def split_samples(cache, cfg: TrainConfig, split: str, stride_frames: int | None = None) -> SampleSet:
     """The protocol windows of one split of an open cache as a SampleSet (`stride_frames`: the
     paper windows' stride, default the run's); no window at all is an InputError."""
-    windows = split_windows(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
-                            cfg.stride_frames if stride_frames is None else stride_frames)
-    if not windows:
-        raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, "
-                         f"subset {cfg.subset}) in split {split!r}", path=cfg.cache)
-    return SampleSet(cache, windows, cfg.protocol, max_objects=cache_max_objects(cache), resident_mb=cfg.resident_mb)
+    return split_sample_set(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
+                            cfg.stride_frames if stride_frames is None else stride_frames, cfg.resident_mb, cfg.cache)
 
 
 def _load_sets(cfg: TrainConfig) -> tuple[SampleSet, SampleSet, dict[str, Any], float]:
