@@ -39,11 +39,11 @@ ABLATIONS = {
     "box_motion": ["--set", "box_motion=true"],
     "switching_head": ["--set", "future_head=switching"],
 }
-RUNS: dict[str, list[str]] = dict(PROTOCOL_ARGS)
-RUNS.update({f"{protocol}_{model}": [*args, "--model", model]
-             for protocol, args in PROTOCOL_ARGS.items() if protocol != "paper_h90" for model in BASELINES})
-RUNS.update({f"paper_h90_{model}": [*PROTOCOL_ARGS["paper_h90"], "--model", model]
-             for model in ("boosted", "boosted_switching")})
+BASELINE_RUNS = {f"{protocol}_{model}": [*args, "--model", model]
+                 for protocol, args in PROTOCOL_ARGS.items() if protocol != "paper_h90" for model in BASELINES}
+BASELINE_RUNS.update({f"paper_h90_{model}": [*PROTOCOL_ARGS["paper_h90"], "--model", model]
+                      for model in ("boosted", "boosted_switching")})
+RUNS: dict[str, list[str]] = {**PROTOCOL_ARGS, **BASELINE_RUNS}
 RUNS["paper_h30_graph_init_concat"] = [*PROTOCOL_ARGS["paper_h30"], "--init", "{out}/paper_h30_concat"]
 RUNS.update({f"paper_h30_{name}": [*PROTOCOL_ARGS["paper_h30"], *args] for name, args in ABLATIONS.items()})
 RUNS["location_h30"] = ["--model", "location", "--horizon", "30"]
@@ -52,9 +52,7 @@ ENSEMBLES = {f"{protocol}_ensemble": [protocol, f"{protocol}_boosted_switching"]
 """`stipgraph ensemble` of the graph model and boosted_switching, per protocol (members run first)."""
 SUITES = {
     "protocols": list(PROTOCOL_ARGS),
-    "models": [f"{protocol}_{model}" for protocol in PROTOCOL_ARGS if protocol != "paper_h90" for model in BASELINES]
-    + ["paper_h90_boosted", "paper_h90_boosted_switching", "paper_h30_graph_init_concat", "location_h30"]
-    + list(ENSEMBLES),
+    "models": [*BASELINE_RUNS, "paper_h30_graph_init_concat", "location_h30", *ENSEMBLES],
     "ablations": [f"paper_h30_{name}" for name in ABLATIONS],
 }
 SUITES["all"] = [name for suite in ("protocols", "models", "ablations") for name in SUITES[suite]]
