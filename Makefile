@@ -3,14 +3,14 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 DATASET ?= jaad
-ROOT ?= ../shared/data/jaad
+ROOT ?=
 OUT ?= out
 MODE ?= geometry
 PYTEST_ARGS ?=
 
 .PHONY: install test demo features clean
 
-$(BIN)/stipgraph: pyproject.toml
+$(BIN)/stipgraph: pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.14.1 torchvision==0.29.1 || $(BIN)/pip install --quiet torch torchvision
 	$(BIN)/pip install --quiet -e '.[dev]'
@@ -24,8 +24,11 @@ test: install
 demo: install
 	$(BIN)/stipgraph demo --out $(OUT)/demo
 
+# With ROOT=DIR, reads that dataset; without it, the bundled JAAD annotations (jaad) or a small
+# synthetic dataset in the real format (stip, pie), which the first line printed says.
 features: install
-	$(BIN)/stipgraph features --dataset $(DATASET) --root $(ROOT) --mode $(MODE) --out $(OUT)/$(DATASET)_$(MODE).h5
+	@$(BIN)/stipgraph features --dataset $(DATASET) $(if $(ROOT),--root $(ROOT),--sample) --mode $(MODE) \
+		--out $(OUT)/$(DATASET)_$(MODE).h5
 
 clean:
 	rm -rf $(OUT) .pytest_cache

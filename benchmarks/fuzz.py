@@ -24,8 +24,8 @@ import numpy as np
 from stipgraph.datasets import jaad
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.datasets.mutate import Sandbox, judge, mutate, split_problems, video_problems
+from stipgraph.sample_data import unpack_bundled_jaad
 
-JAAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "jaad"
 JAAD_VIDEOS = ("video_0207", "video_0246", "video_0323", "video_0283")
 """Short real videos covering every track kind: 0207 behaviour only (60 frames), 0246 behaviour and
 bystander, 0323 bystanders and groups, 0283 all three kinds."""
@@ -53,7 +53,7 @@ def _video_check(video_id: str, manifest: dict | None) -> Callable[[Any], list[s
     return check
 
 
-def jaad_targets(source: Path = JAAD_ROOT, videos: tuple[str, ...] = JAAD_VIDEOS) -> list[Target]:
+def jaad_targets(source: Path, videos: tuple[str, ...] = JAAD_VIDEOS) -> list[Target]:
     """The four annotation files of each video in `videos`, and the default split files."""
     manifest = load_manifest("jaad")
     targets = []
@@ -203,7 +203,8 @@ def run(
         pools: list[tuple[Sandbox, list[Target]]] = []
         for fmt in formats:
             if fmt == "jaad":
-                pools.append((Sandbox(JAAD_ROOT, Path(tmp) / "jaad"), jaad_targets()))
+                bundled = unpack_bundled_jaad(Path(tmp) / "bundled")
+                pools.append((Sandbox(bundled, Path(tmp) / "jaad"), jaad_targets(bundled)))
                 continue
             made = synthetic_targets(fmt, Path(tmp), seed)
             if made is None:
@@ -265,9 +266,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(args: argparse.Namespace) -> int:
-    if not JAAD_ROOT.is_dir() and "jaad" in args.formats:
-        print(f"JAAD annotations not found at {JAAD_ROOT}", file=sys.stderr)
-        return 2
     formats = tuple(name for name in args.formats.split(",") if name)
     summary = run(args.count, args.seconds, args.seed, formats, args.timeout)
     print(json.dumps(summary))

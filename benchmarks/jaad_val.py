@@ -3,8 +3,11 @@
 Runs the same `stipgraph` commands the README shows, one after another, and collects the
 val figures so the README's table and docs/results.md can be regenerated with one command each:
 
-    .venv/bin/python benchmarks/jaad_val.py --root ../shared/data/jaad --out out/jaad_val
-    .venv/bin/python benchmarks/jaad_val.py --root ../shared/data/jaad --out out/jaad_val --suite all --keep
+    .venv/bin/python benchmarks/jaad_val.py --out out/jaad_val
+    .venv/bin/python benchmarks/jaad_val.py --out out/jaad_val --suite all --keep
+
+Without `--root` it reads the JAAD annotations bundled with the package (the 206 default train
+and val videos); `--root DIR` reads a JAAD clone instead.
 """
 
 from __future__ import annotations
@@ -86,7 +89,8 @@ def markdown(results: dict[str, dict], commands: dict[str, str] | None = None) -
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, required=True, help="JAAD root with annotation folders and split_ids")
+    parser.add_argument("--root", type=Path, default=None,
+                        help="JAAD root with annotation folders and split_ids [default: the bundled annotations]")
     parser.add_argument("--out", type=Path, default=Path("out/jaad_val"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--suite", choices=list(SUITES), default="protocols",
@@ -101,7 +105,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     cache = args.out / "jaad_geometry.h5"
     started = time.perf_counter()
-    stipgraph("features", "--dataset", "jaad", "--root", str(args.root), "--out", str(cache), "--no-progress")
+    source = ["--root", str(args.root)] if args.root is not None else ["--sample"]
+    stipgraph("features", "--dataset", "jaad", *source, "--out", str(cache), "--no-progress")
     results: dict[str, dict] = {}
     seconds: dict[str, float] = {}
     commands: dict[str, str] = {}

@@ -38,6 +38,9 @@ import tracemalloc
 from pathlib import Path
 from typing import Any
 
+from stipgraph.sample_data import unpack_bundled_jaad
+
+
 def _status_kb(field: str) -> int | None:
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
@@ -208,7 +211,7 @@ def _ratios(small: dict[str, Any], large: dict[str, Any], keys: tuple[str, ...])
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--source", choices=("synth", "jaad"), default="synth")
-    parser.add_argument("--jaad-root", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/jaad")
+    parser.add_argument("--jaad-root", type=Path, default=None, help="JAAD root [default: the bundled annotations]")
     parser.add_argument("--videos", type=int, default=None, help="videos of the 1x set (synth 4, jaad 10)")
     parser.add_argument("--scale", type=int, default=4, help="the larger set has this many times the videos")
     parser.add_argument("--frames", type=int, default=120, help="synthetic video length")
@@ -239,7 +242,7 @@ def main(argv: list[str] | None = None) -> None:
     train_args = ["--epochs", str(args.epochs), "--obs", str(args.obs), "--horizon", str(args.horizon),
                   "--stride", str(args.stride)]
     report: dict[str, Any] = {
-        "source": "synthetic jaad (annotations only)" if args.source == "synth" else f"jaad {args.jaad_root}",
+        "source": "synthetic jaad (annotations only)" if args.source == "synth" else f"jaad {args.jaad_root or 'bundled'}",
         "videos": sizes,
         "frames_per_video": args.frames if args.source == "synth" else "as recorded",
         "python": sys.version.split()[0],
@@ -247,6 +250,8 @@ def main(argv: list[str] | None = None) -> None:
     extraction: dict[str, Any] = {}
     training: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="stipgraph-memory-") as tmp:
+        if args.source == "jaad" and args.jaad_root is None:
+            args.jaad_root = unpack_bundled_jaad(Path(tmp) / "bundled")
         for label, n in sizes.items():
             folder = Path(tmp) / f"root_{label}"
             if args.source == "synth":

@@ -86,7 +86,11 @@ def main(debug: bool) -> None:
 
 @main.command()
 @click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), required=True, help="Dataset format of ROOT.")
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root folder.")
+@click.option("--root", type=click.Path(path_type=Path), default=None,
+              help="Dataset root folder (or --sample when you have none).")
+@click.option("--sample", is_flag=True,
+              help="No dataset at hand: extract the JAAD annotations bundled with stipgraph (jaad) or a small "
+                   "synthetic dataset in the real format, generated beside --out (stip, pie).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Cache to write (X.h5, plus X.parquet).")
 @click.option(
     "--mode",
@@ -101,9 +105,11 @@ def main(debug: bool) -> None:
               help="Extract only the I-th of N deterministic shares of the videos (join with merge-cache).")
 @click.option("--no-progress", is_flag=True, help="Hide the per-video progress bar.")
 @click.option("--encoder", default=None, metavar="imagenet|random|FILE",
-              help="[visual] Frozen ResNet-18 weights: imagenet (torchvision IMAGENET1K_V1, never downloaded: "
-                   "from --weights or the torch hub cache), random (fixed seeds; tests only), or a checkpoint "
-                   "written by stipgraph pretrain.  [default: imagenet]")
+              help="[visual] Frozen ResNet-18 weights: imagenet (torchvision IMAGENET1K_V1: from --weights or the "
+                   "torch hub cache, downloaded there by torchvision when missing unless --offline), random (fixed "
+                   "seeds; tests only), or a checkpoint written by stipgraph pretrain.  [default: imagenet]")
+@click.option("--offline", is_flag=True, default=None,
+              help="Never download weights (as STIPGRAPH_OFFLINE=1): missing weights are one error naming the file.")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, metavar="FILE",
               help="[visual] The ImageNet weights file resnet18-f37072fd.pth [default: "
                    "$TORCH_HOME/hub/checkpoints/resnet18-f37072fd.pth].")
@@ -112,7 +118,7 @@ def main(debug: bool) -> None:
                    "see --segmenter-weights) or stip (STIP's instance mask files).  [default: gt]")
 @click.option("--segmenter-weights", type=click.Path(path_type=Path), default=None, metavar="FILE",
               help="[visual] Mask R-CNN weights maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth [default: the torch hub "
-                   "cache].")
+                   "cache, downloaded there when missing unless --offline].")
 @click.option("--input-size", type=click.IntRange(32, 1024), default=None,
               help="[visual] Side of the square encoder input in pixels.  [default: 224]")
 @click.option("--batch-size", type=click.IntRange(1), default=None,
@@ -129,7 +135,8 @@ def main(debug: bool) -> None:
 @guarded
 def features(
     dataset: str,
-    root: Path,
+    root: Path | None,
+    sample: bool,
     out: Path,
     mode: str,
     split_type: str,
@@ -151,6 +158,15 @@ def features(
     """
     from stipgraph.extract.run import FeaturesConfig, parse_shard, run_features
 
+    if (root is None) == (not sample):
+        raise InputError("give either --root DIR (a dataset root) or --sample (bundled or synthetic data), not both"
+                         if sample else "missing --root DIR (a dataset root); or pass --sample to use bundled "
+                         "(jaad) or synthetic (stip, pie) data")
+    if sample:
+        from stipgraph.sample_data import sample_root
+
+        root, notice = sample_root(dataset, Path(out).parent)
+        click.echo(notice)
     config = FeaturesConfig(
         dataset=dataset,
         root=root,
@@ -379,7 +395,9 @@ def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: in
 @click.option("--input-size", type=click.IntRange(32), default=112, show_default=True)
 @click.option("--init", type=click.Choice(["imagenet", "random"]), default="imagenet", show_default=True,
               help="Encoder initialisation (ImageNet weights from the torch cache or --weights).")
-@click.option("--weights", type=click.Path(path_type=Path), default=None, help="ImageNet ResNet-18 weights file.")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="ImageNet ResNet-18 weights file [default: the torch hub cache, downloaded there when missing].")
+@click.option("--offline", is_flag=True, help="Never download weights (as STIPGRAPH_OFFLINE=1).")
 @click.option("--segmenter", type=click.Choice(["gt", "maskrcnn", "stip"]), default="gt", show_default=True)
 @click.option("--segmenter-weights", type=click.Path(path_type=Path), default=None)
 @click.option("--max-windows", type=click.IntRange(1), default=None, help="Windows per split and epoch.")

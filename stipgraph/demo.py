@@ -2,24 +2,10 @@
 
 from __future__ import annotations
 
-import tarfile
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
-DEMO_ARCHIVE = "jaad_demo.tar.gz"
-
-
-def unpack_demo_dataset(out: Path) -> Path:
-    """Unpack the bundled JAAD annotations (the 206 videos of the default train and val splits) under `out`."""
-    root = Path(out) / "jaad_demo"
-    if (root / "split_ids" / "default" / "train.txt").exists():
-        return root
-    Path(out).mkdir(parents=True, exist_ok=True)
-    with resources.as_file(resources.files("stipgraph.data") / DEMO_ARCHIVE) as archive:
-        with tarfile.open(archive, "r:gz") as bundle:
-            bundle.extractall(out, filter="data")
-    return root
+from stipgraph.sample_data import unpack_bundled_jaad
 
 
 def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, Any]]]:
@@ -29,7 +15,7 @@ def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, 
     from stipgraph.graphmodel.config import EvalConfig, TrainConfig
 
     out = Path(out)
-    root = unpack_demo_dataset(out)
+    root = unpack_bundled_jaad(out)
     cache = out / "jaad_demo.h5"
     if not cache.exists():
         run_features(FeaturesConfig(dataset="jaad", root=root, out=cache))

@@ -1,4 +1,5 @@
-"""Shared fixtures: the real JAAD annotations, a small copy of nine of its videos, a tiny cache."""
+"""Shared fixtures: the real JAAD annotations (the package's bundled copy), a small copy of nine of
+its videos, a tiny cache. Nothing here reads outside the repository and the temporary folders."""
 
 from __future__ import annotations
 
@@ -6,12 +7,13 @@ import shutil
 from pathlib import Path
 from typing import Callable, Sequence
 
+import os
+
 import pytest
 
 from stipgraph.datasets.jaad import annotation_path
 
-JAAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "jaad"
-"""`../shared/data/jaad` beside the checkout: the JAAD 2.0 annotations of 206 videos."""
+os.environ["STIPGRAPH_OFFLINE"] = "1"  # tests never reach the network: weights are never fetched
 
 SMALL_TRAIN = ("video_0012", "video_0157", "video_0198", "video_0325", "video_0335", "video_0342")
 SMALL_VAL = ("video_0073", "video_0181", "video_0263")
@@ -40,15 +42,12 @@ def copy_jaad_videos(
 
 
 @pytest.fixture(scope="session")
-def jaad_root() -> Path:
-    """The shared JAAD annotations; a missing folder fails the test run, it is not skipped."""
-    if not (JAAD_ROOT / "annotations").is_dir() or not (JAAD_ROOT / "split_ids" / "default").is_dir():
-        pytest.fail(
-            f"JAAD annotations not found at {JAAD_ROOT}: the tests need ../shared/data/jaad "
-            "(annotations*/ and split_ids/default/) beside the repository",
-            pytrace=False,
-        )
-    return JAAD_ROOT
+def jaad_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real JAAD 2.0 annotations of the 206 default train and val videos, unpacked once per
+    session from the archive the package bundles (`stipgraph/data/jaad_demo.tar.gz`); read-only."""
+    from stipgraph.sample_data import unpack_bundled_jaad
+
+    return unpack_bundled_jaad(tmp_path_factory.mktemp("bundled_jaad"))
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,6 @@ from click.testing import CliRunner
 
 from stipgraph.cli import main
 
-JAAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "jaad"
 TWO_VIDEOS = {"train": "video_0157", "val": "video_0273"}
 FOLDERS = {
     "annotations": "{}.xml",
@@ -22,16 +21,14 @@ FOLDERS = {
 
 
 @pytest.fixture
-def two_video_root(tmp_path: Path) -> Path:
+def two_video_root(tmp_path: Path, jaad_root: Path) -> Path:
     """A writable JAAD root with one train and one val video copied from the real data."""
-    if not JAAD_ROOT.is_dir():
-        pytest.fail(f"the shared JAAD annotations are missing: expected them at {JAAD_ROOT}")
     root = tmp_path / "jaad"
     (root / "split_ids" / "default").mkdir(parents=True)
     for split, video in TWO_VIDEOS.items():
         for folder, pattern in FOLDERS.items():
             (root / folder).mkdir(exist_ok=True)
-            shutil.copy(JAAD_ROOT / folder / pattern.format(video), root / folder)
+            shutil.copy(jaad_root / folder / pattern.format(video), root / folder)
         (root / "split_ids" / "default" / f"{split}.txt").write_text(video + "\n")
     return root
 
@@ -134,3 +131,34 @@ def test_features_train_eval_round_trip(two_video_root, tmp_path):
                   "--max-objects", "3", "--no-progress").exit_code == 0
     mismatch = invoke("eval", "--cache", other, "--checkpoint", run)
     assert_clean_failure(mismatch)
+
+
+@pytest.mark.parametrize("dataset", ["stip", "pie"])
+def test_sample_features_are_synthetic_and_say_so_first(tmp_path, dataset):
+    out = tmp_path / "out" / f"{dataset}.h5"
+    result = invoke("features", "--dataset", dataset, "--sample", "--out", out, "--no-progress")
+    assert result.exit_code == 0, result.output
+    first = result.output.splitlines()[0]
+    assert "SYNTHETIC" in first and "ROOT=" in first and "--root" in first
+    assert out.exists() and out.with_suffix(".parquet").exists()
+    assert (tmp_path / "out" / f"synthetic_{dataset}" / "synthetic_report.json").exists()
+
+
+def test_sample_jaad_features_read_the_bundled_annotations(tmp_path):
+    out = tmp_path / "jaad.h5"
+    result = invoke("features", "--dataset", "jaad", "--sample", "--out", out, "--no-progress")
+    assert result.exit_code == 0, result.output
+    assert "bundled" in result.output.splitlines()[0]
+    from stipgraph.graphmodel.cache_reader import open_cache
+
+    with open_cache(out) as cache:
+        assert len(cache.videos()) == 206
+
+
+def test_root_or_sample_and_a_root_of_another_dataset(two_video_root, tmp_path):
+    assert_clean_failure(invoke("features", "--dataset", "jaad", "--out", tmp_path / "x.h5"), "--root", "--sample")
+    assert_clean_failure(invoke("features", "--dataset", "jaad", "--root", two_video_root, "--sample",
+                                "--out", tmp_path / "x.h5"), "not both")
+    for dataset in ("stip", "pie"):
+        assert_clean_failure(invoke("features", "--dataset", dataset, "--root", two_video_root,
+                                    "--out", tmp_path / "x.h5"), f"not a {dataset} root", str(two_video_root))

@@ -28,7 +28,7 @@ VOCAB = MANIFEST["vocabularies"]
 
 @pytest.fixture(scope="module")
 def real_videos(jaad_root: Path) -> dict[str, Any]:
-    """Every video of the shared JAAD root, read once."""
+    """Every video of the bundled JAAD root, read once."""
     return {video_id: jaad.read_video(jaad_root, video_id) for video_id in jaad.list_videos(jaad_root)}
 
 

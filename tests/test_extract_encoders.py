@@ -1,4 +1,4 @@
-"""Frozen ResNet-18 encoders: determinism, shapes, frozen state, and weights that are never downloaded."""
+"""Frozen ResNet-18 encoders: determinism, shapes, frozen state, and weights found or refused offline."""
 
 from __future__ import annotations
 

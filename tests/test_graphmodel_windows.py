@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -16,7 +14,6 @@ from stipgraph.graphmodel.windows import (
     targets_from_track,
 )
 
-JAAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "jaad"
 
 
 def beh(cross, crossing=1, crossing_point_index=-1, name="t"):
@@ -68,13 +65,11 @@ def test_benchmark_subsets_and_minimum_length():
 
 
 @pytest.fixture(scope="module")
-def jaad_targets():
-    if not JAAD_ROOT.is_dir():
-        pytest.fail(f"the shared JAAD annotations are missing: expected them at {JAAD_ROOT}")
-    splits = jaad.read_splits(JAAD_ROOT)
+def jaad_targets(jaad_root):
+    splits = jaad.read_splits(jaad_root)
     targets: dict[str, list[TrackTargets]] = {"train": [], "val": []}
     for video_id, split in splits.items():
-        video = jaad.read_video(JAAD_ROOT, video_id)
+        video = jaad.read_video(jaad_root, video_id)
         targets[split].extend(targets_from_track(video_id, track) for track in video.tracks)
     return targets
 

@@ -13,6 +13,8 @@ from stipgraph.datasets.records import BEHAVIOUR_NAMES, Track, Video
 from stipgraph.errors import InputError
 
 NAME = "jaad"
+ROOT_LAYOUT = "annotations/video_NNNN.xml (and annotations_attributes/, annotations_traffic/, annotations_vehicle/, split_ids/)"
+"""What a JAAD root holds, for the message about a folder that is not one."""
 
 MAX_FRAMES = 1_000_000
 """Largest frame count accepted (about 9 hours at 30 fps); per-frame arrays are this long."""

@@ -21,6 +21,8 @@ from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 
 NAME = "pie"
+ROOT_LAYOUT = "annotations/setNN/video_NNNN_annt.xml (and annotations_attributes/, annotations_vehicle/)"
+"""What a PIE root holds, for the message about a folder that is not one."""
 MAX_COORDINATE = 1e7
 MAX_FRAMES = 1_000_000  # about 9 hours at 30 fps; per-frame context arrays are this long
 MAX_IMAGE_SIDE = 100_000

@@ -25,6 +25,8 @@ from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 
 NAME = "stip"
+ROOT_LAYOUT = "one folder per sequence SEQ holding SEQ/new_SEQ_idx00.mkv.json (or SEQ/SEQ_idx00.mkv.json)"
+"""What a STIP root holds, for the message about a folder that is not one."""
 MAX_COORDINATE = 1e7
 MAX_FRAMES = 1_000_000  # about 14 hours at 20 fps; per-frame context arrays are this long
 MAX_IMAGE_SIDE = 100_000

@@ -14,10 +14,14 @@ from torch import nn
 from torchvision.models import ResNet18_Weights, resnet18
 
 from stipgraph.errors import InputError
+from stipgraph.extract.weights import hub_path
+from stipgraph.extract.weights import weights_file as weights_file_for
 
 FEATURE_DIM = 512
 """Width of ResNet-18's pooled feature (the input of its classifier, which is removed)."""
 
+IMAGENET_WEIGHTS = ResNet18_Weights.IMAGENET1K_V1
+"""The ImageNet weights of `--encoder imagenet` (torchvision's entry: its URL, file name and hash)."""
 IMAGENET_FILE = "resnet18-f37072fd.pth"
 """File name torchvision gives the ImageNet weights in the torch hub cache (`ResNet18_Weights.IMAGENET1K_V1`)."""
 
@@ -136,8 +140,8 @@ def _load_trunk_state(model: nn.Module, state: Any, path: Path, record: str | No
 
 
 def imagenet_weights_path() -> Path:
-    """Where the ImageNet ResNet-18 weights are looked for when no file is given."""
-    return Path(torch.hub.get_dir()) / "checkpoints" / IMAGENET_FILE
+    """Where the ImageNet ResNet-18 weights are looked for (and downloaded to) when no file is given."""
+    return hub_path(IMAGENET_WEIGHTS)
 
 
 def load_encoder(
@@ -147,10 +151,12 @@ def load_encoder(
     seed: int = 0,
     input_size: int | None = None,
     device: str | torch.device = "cpu",
+    offline: bool = False,
 ) -> Encoder:
-    """A frozen ResNet-18 encoder; nothing is ever downloaded.
+    """A frozen ResNet-18 encoder.
 
-    `kind` is `imagenet` (weights from `weights_file`, else the torch hub cache), `random`
+    `kind` is `imagenet` (weights from `weights_file`, else the torch hub cache, where a missing
+    file is downloaded through torchvision unless `offline` or STIPGRAPH_OFFLINE is set), `random`
     (deterministic initialisation from `seed`, for tests), or the path of a checkpoint written
     by `stipgraph pretrain` (`{'appearance': state_dict, 'mask': state_dict, 'config': dict}`),
     of which `role` picks the state_dict.
@@ -165,15 +171,7 @@ def load_encoder(
             model = resnet18_trunk()
         return Encoder(model, f"resnet18/random/seed{seed}", f"random init, seed {seed}", preprocessing, device)
     if kind == "imagenet":
-        path = Path(weights_file) if weights_file is not None else imagenet_weights_path()
-        if not path.is_file():
-            raise InputError(
-                f"ImageNet ResNet-18 weights not found; nothing is downloaded: put {IMAGENET_FILE} "
-                f"(torchvision ResNet18_Weights.IMAGENET1K_V1, "
-                f"{ResNet18_Weights.IMAGENET1K_V1.url}) at {imagenet_weights_path()} "
-                f"or pass it with --weights FILE",
-                path,
-            )
+        path = weights_file_for(IMAGENET_WEIGHTS, weights_file, "ImageNet ResNet-18", "--weights", offline)
         model = resnet18_trunk()
         _load_trunk_state(model, _torch_load(path), path, None)
         sha = file_sha256(path)

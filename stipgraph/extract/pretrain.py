@@ -93,6 +93,7 @@ class PretrainConfig:
     num_threads: int | None = None
     device: str = "cpu"
     progress: bool = True
+    offline: bool = False  # never download weights (STIPGRAPH_OFFLINE=1 does the same)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values (paths as strings)."""
@@ -421,14 +422,15 @@ def run_pretrain(cfg: PretrainConfig) -> Path:
                          cfg.root)
     val_plans = _split_plans(cfg, "val", rng)
     segmenter = load_segmenter(cfg.segmenter, weights_file=cfg.segmenter_weights,
-                               stip_root=cfg.root if cfg.segmenter == "stip" else None)
+                               stip_root=cfg.root if cfg.segmenter == "stip" else None,
+                               **({"offline": cfg.offline} if cfg.segmenter == "maskrcnn" else {}))
     preprocessing = imagenet_preprocessing(cfg.input_size)
     try:
         device = torch.device(cfg.device)
     except RuntimeError as error:
         raise InputError(f"unknown device {cfg.device!r} ({error})") from None
     initial = {role: load_encoder(cfg.init, cfg.weights, role=role, seed=cfg.seed, input_size=cfg.input_size,
-                                  device=device) for role in ("appearance", "mask")}
+                                  device=device, offline=cfg.offline) for role in ("appearance", "mask")}
     trunks = {role: encoder.module for role, encoder in initial.items()}
     for trunk in trunks.values():
         trunk.requires_grad_(True)  # trained: load_encoder hands out frozen trunks, pretraining unfreezes them

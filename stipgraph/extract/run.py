@@ -39,8 +39,8 @@ SLOW_VIDEO_ENV = "STIPGRAPH_TEST_SLOW_VIDEO_SECONDS"
 
 @dataclass
 class FeaturesConfig:
-    """Options of one `stipgraph features` run; `out`, `progress` and `shard` do not change the
-    content of a video, so they are not part of `config_json`."""
+    """Options of one `stipgraph features` run; `out`, `progress`, `shard` and `offline` do not change
+    the content of a video, so they are not part of `config_json`."""
 
     dataset: str
     root: Path
@@ -51,6 +51,7 @@ class FeaturesConfig:
     videos: list[str] | None = None  # restrict to these video ids; None means every video
     progress: bool = True
     shard: tuple[int, int] | None = None  # (i, n), 1 <= i <= n: every n-th sorted video from the i-th
+    offline: bool = False  # never download weights (STIPGRAPH_OFFLINE=1 does the same)
     # visual mode only (geometry mode refuses them changed from these defaults):
     encoder: str = "imagenet"  # 'imagenet', 'random' or the path of a `stipgraph pretrain` checkpoint
     weights: Path | None = None  # imagenet: the ResNet-18 weights file; None: the torch hub cache
@@ -148,14 +149,15 @@ def visual_mode(cfg: FeaturesConfig) -> FeatureMode:
 
     _check_visual_options(cfg)
     if cfg.encoder == "imagenet":  # one set of weights serves both roles
-        shared = load_encoder("imagenet", cfg.weights, input_size=cfg.input_size)
+        shared = load_encoder("imagenet", cfg.weights, input_size=cfg.input_size, offline=cfg.offline)
         encoders = {role: shared for role in ROLES}
     else:
         encoders = {
             role: load_encoder(cfg.encoder, role=role, seed=RANDOM_ENCODER_SEEDS[role], input_size=cfg.input_size)
             for role in ROLES
         }
-    segmenter = load_segmenter(cfg.segmenter, weights_file=cfg.segmenter_weights, stip_root=cfg.root)
+    segmenter = load_segmenter(cfg.segmenter, weights_file=cfg.segmenter_weights, stip_root=cfg.root,
+                               **({"offline": cfg.offline} if cfg.segmenter == "maskrcnn" else {}))
     side_views = None
     if cfg.dataset == "stip" and cfg.three_camera:
         side_segmenter = segmenter if cfg.segmenter == "maskrcnn" else None  # gt covers side tracks; stip: front only
@@ -271,7 +273,10 @@ def run_features(cfg: FeaturesConfig) -> Path:
     reader = get_reader(cfg.dataset)
     mode = feature_mode(cfg)
     options = reader_options(cfg)
-    selection = _select_videos(cfg, reader.list_videos(cfg.root))
+    available = reader.list_videos(cfg.root)
+    if not available:
+        raise InputError(f"not a {cfg.dataset} root: no annotation files found; expected {reader.ROOT_LAYOUT}", cfg.root)
+    selection = _select_videos(cfg, available)
     if not selection:
         raise InputError("no videos to extract", cfg.root)
     video_ids = selection if shard is None else shard_videos(selection, shard)

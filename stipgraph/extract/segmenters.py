@@ -40,6 +40,8 @@ from stipgraph.datasets.records import OBJECT_KINDS, Track, Video
 from stipgraph.errors import InputError
 from stipgraph.extract.encoders import file_sha256
 from stipgraph.extract.masks import box_mask, paste_mask, tight_mask
+from stipgraph.extract.weights import hub_path
+from stipgraph.extract.weights import weights_file as weights_file_for
 
 CLASSES = ("person",) + OBJECT_KINDS + ("road_user",)
 """Object class names; the id of a class is its position (0 person, 1 vehicle, 2 traffic_light,
@@ -193,8 +195,10 @@ class StipInstanceSegmenter:
 
 
 def maskrcnn_weights_path() -> Path:
-    """Where the COCO Mask R-CNN weights are looked for when no file is given."""
-    return Path(torch.hub.get_dir()) / "checkpoints" / MASKRCNN_FILE
+    """Where the COCO Mask R-CNN weights are looked for (and downloaded to) when no file is given."""
+    from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
+
+    return hub_path(MaskRCNN_ResNet50_FPN_Weights.COCO_V1)
 
 
 def objects_from_detections(
@@ -252,22 +256,18 @@ def load_maskrcnn_segmenter(
     mask_threshold: float = 0.5,
     classes: Collection[int] | None = None,
     device: str | torch.device = "cpu",
+    offline: bool = False,
     **model_options: Any,
 ) -> MaskRCNNSegmenter:
-    """Mask R-CNN (ResNet-50 FPN) with COCO weights from `weights_file` or the torch hub cache; never downloads.
+    """Mask R-CNN (ResNet-50 FPN) with COCO weights from `weights_file` or the torch hub cache (a missing
+    file is downloaded through torchvision unless `offline` or STIPGRAPH_OFFLINE is set).
 
     `model_options` go to `maskrcnn_resnet50_fpn` (e.g. `min_size`, `max_size`, `box_score_thresh`).
     """
     from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights, maskrcnn_resnet50_fpn
 
-    path = Path(weights_file) if weights_file is not None else maskrcnn_weights_path()
-    if not path.is_file():
-        raise InputError(
-            f"COCO Mask R-CNN weights not found; nothing is downloaded: put {MASKRCNN_FILE} "
-            f"(torchvision MaskRCNN_ResNet50_FPN_Weights.COCO_V1, {MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url}) "
-            f"at {maskrcnn_weights_path()} or pass the file explicitly",
-            path,
-        )
+    path = weights_file_for(MaskRCNN_ResNet50_FPN_Weights.COCO_V1, weights_file, "COCO Mask R-CNN",
+                            "--segmenter-weights", offline)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a corrupt or foreign file
