@@ -100,23 +100,23 @@ def child_extract(root: Path, out: Path, trace: bool) -> dict[str, Any]:
     per-video loop alone (before the parts are joined into the cache)."""
     import h5py
 
-    from stipgraph.extract import cache_writer
-    from stipgraph.extract.run import FeaturesConfig, run_features
+    from stipgraph.extract import run as extraction
+    from stipgraph.extract.config import FeaturesConfig
 
     importlib.import_module("stipgraph.extract.geometry")  # run_features imports it lazily: not part of the peak
     loop_peak_kb: list[int] = []
-    original_assemble = cache_writer.assemble_cache
+    original_assemble = extraction.assemble_cache
 
     def recording_assemble(*args: Any, **kwargs: Any) -> Any:
         loop_peak_kb.append(_status_kb("VmHWM") or 0)
         return original_assemble(*args, **kwargs)
 
-    cache_writer.assemble_cache = recording_assemble
+    extraction.assemble_cache = recording_assemble
     try:
         with MemoryProbe(trace) as probe:
-            run_features(FeaturesConfig(dataset="jaad", root=root, out=out, progress=False))
+            extraction.run_features(FeaturesConfig(dataset="jaad", root=root, out=out, progress=False))
     finally:
-        cache_writer.assemble_cache = original_assemble
+        extraction.assemble_cache = original_assemble
     result = dict(probe.result)
     if not trace and probe.reset and loop_peak_kb:
         result["loop_rss_growth_mb"] = max(loop_peak_kb[0] - probe.baseline_kb, 0) / 1024
@@ -135,8 +135,8 @@ def child_train(
     import torch
 
     from stipgraph.graphmodel import train
-    from stipgraph.graphmodel.config import TrainConfig
-    from stipgraph.graphmodel.samples import SampleSet
+    from stipgraph.graphmodel.config import CrossingTrainConfig
+    from stipgraph.graphmodel.tasks.crossing_samples import SampleSet
 
     torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])  # imports torch._dynamo (about 70 MB) before the baseline
     sets: list[SampleSet] = []
@@ -147,7 +147,7 @@ def child_train(
         sets.append(self)
 
     SampleSet.__init__ = recording_init  # type: ignore[method-assign]
-    cfg = TrainConfig(cache=cache, out=out, obs_frames=obs, horizon_frames=horizon, stride_frames=stride,
+    cfg = CrossingTrainConfig(cache=cache, out=out, obs_frames=obs, horizon_frames=horizon, stride_frames=stride,
                       epochs=epochs, num_threads=1, progress=False, resident_mb=resident_mb)
     try:
         with MemoryProbe(trace) as probe:

@@ -1,3 +1,5 @@
 """stipgraph: pedestrian crossing-intent prediction with spatiotemporal graphs."""
 
-__version__ = "0.1.0"
+from stipgraph.version import __version__
+
+__all__ = ["__version__"]

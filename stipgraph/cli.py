@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import json
 import sys
 import traceback
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import click
 
@@ -156,7 +154,8 @@ def features(
     ResNet-18s; options marked [visual] apply to it alone. Options that change the features
     are part of the cache's configuration, so resuming with other ones is refused.
     """
-    from stipgraph.extract.run import FeaturesConfig, parse_shard, run_features
+    from stipgraph.extract.config import FeaturesConfig, parse_shard
+    from stipgraph.extract.run import run_features
 
     if (root is None) == (not sample):
         raise InputError("give either --root DIR (a dataset root) or --sample (bundled or synthetic data), not both"
@@ -183,22 +182,23 @@ def features(
 
 
 def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    from stipgraph.graphmodel.registry import help_text
+
     options = [
         click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
-        click.option("--model", default="graph", show_default=True,
-                     help="graph, concat, gru_boxes, cnn1d, constant_velocity, boosted, boosted_switching, "
-                          "or location."),
-        click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default="paper", show_default=True),
-        click.option("--subset", type=click.Choice(["beh", "all"]), default="beh", show_default=True,
-                     help="Benchmark sample set: behaviour tracks, or with bystanders."),
+        click.option("--model", default="graph", show_default=True, help=help_text() + "."),
+        click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default=None,
+                     help="Crossing models: the paper's windows or the PedestrianActionBenchmark's [default: paper]."),
+        click.option("--subset", type=click.Choice(["beh", "all"]), default=None,
+                     help="Benchmark sample set: behaviour tracks, or with bystanders [default: beh]."),
         click.option("--obs", "obs_frames", type=click.IntRange(1), default=None,
-                     help="Observed frames T [default: 30 paper, 16 benchmark]."),
+                     help="Observed frames T [default: 30 paper and location, 16 benchmark]."),
         click.option("--horizon", "horizon_frames", type=click.IntRange(1), default=30, show_default=True,
-                     help="Future frames K to predict (paper protocol)."),
+                     help="Future frames K to predict (paper protocol, location)."),
         click.option("--stride", "stride_frames", type=click.IntRange(1), default=10, show_default=True,
-                     help="Window stride in frames (paper protocol)."),
-        click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs."),
+                     help="Window stride in frames (paper protocol, location)."),
+        click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs [default: 15]."),
         click.option("--seed", type=int, default=0, show_default=True),
         click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-3]."),
         click.option("--patience", type=click.IntRange(0), default=None,
@@ -215,13 +215,13 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--adjacency-norm", type=click.Choice(["row", "none"]), default=None,
                      help="row: each row of the adjacency sums to 1; none: raw edge weights [default: row]."),
         click.option("--features", type=click.Choice(["pedestrian_only", "with_context", "with_object_class"]),
-                     default=None, help="Node features the model sees [default: with_context]."),
+                     default=None, help="Node features the crossing networks see [default: with_context]."),
         click.option("--batch-size", type=click.IntRange(1), default=None, help="Windows per batch [default: 64]."),
         click.option("--resident-mb", type=click.FloatRange(0), default=None,
                      help="Hold a split's track arrays in memory when they fit in this many MB, else stream "
                           "them from the cache within it (0: always hold) [default: 1024]."),
         click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
-                     help="Any other training or ablation setting of TrainConfig, e.g. "
+                     help="Any other training setting, or a setting of the model, e.g. "
                           "--set graph_type=fully_connected "
                           "--set pedestrian_gru=false (repeatable; see docs/results.md for the switches)."),
         click.option("--trapezoid", default=None, metavar="X1,Y1,...,X4,Y4",
@@ -233,94 +233,28 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
     return command
 
 
+TRAIN_FLAGS = {"protocol": "--protocol", "subset": "--subset", "obs_frames": "--obs", "horizon_frames": "--horizon",
+               "stride_frames": "--stride", "graph_layers": "--graph-layers", "adjacency_norm": "--adjacency-norm",
+               "features": "--features", "trapezoid": "--trapezoid", "batch_size": "--batch-size",
+               "resident_mb": "--resident-mb", "patience": "--patience", "lr_schedule": "--lr-schedule",
+               "init": "--init", "lr": "--lr", "epochs": "--epochs"}
+"""Option names -> their flags, for one-line errors about an option a model does not have."""
+
+
 @main.command()
 @_train_options
 @guarded
-def train(**options: Any) -> None:
+def train(overrides: tuple[str, ...], **options: Any) -> None:
     """Stage two: train on the train split of a cache, select the epoch on val.
 
     `--model location` trains the location-centric variant: will any pedestrian be crossing
     inside the trapezoid the car covers within the horizon.
     """
-    options = {key: value for key, value in options.items() if value is not None}
-    if options.get("model") == "location":
-        result = _train_location(options)
-    else:
-        from stipgraph.graphmodel import train as training
-        from stipgraph.graphmodel.config import TrainConfig
+    from stipgraph.graphmodel import train as training
+    from stipgraph.graphmodel.options import train_config
 
-        if "trapezoid" in options:
-            raise InputError("--trapezoid applies to --model location only")
-        options.update(parse_overrides(options.pop("overrides", ()), TrainConfig, set(options)))
-        try:
-            config = TrainConfig(**options).resolved()
-        except ValueError as error:
-            raise InputError(str(error)) from None
-        result = training.run(config)
+    result = training.run(train_config(overrides, TRAIN_FLAGS, **options))
     click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
-
-
-OVERRIDE_EXCLUDED = frozenset({"cache", "out", "resume", "progress"})
-"""TrainConfig fields `--set` may not change (they have options of their own or are not settings)."""
-
-
-def parse_overrides(items: Sequence[str], config_class: type, given: set[str]) -> dict[str, Any]:
-    """`--set NAME=VALUE` items -> config fields, each VALUE parsed as its field's default type
-    (booleans: true/false, dicts and None-default fields: JSON)."""
-    fields = {field.name: field for field in dataclasses.fields(config_class) if field.name not in OVERRIDE_EXCLUDED}
-    parsed: dict[str, Any] = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        name = name.strip().replace("-", "_")
-        if not sep or name not in fields:
-            raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {sorted(fields)}")
-        if name in given or name in parsed:
-            raise InputError(f"--set {item!r}: {name} is given twice")
-        default = fields[name].default
-        try:
-            if isinstance(default, bool):
-                if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
-                    raise ValueError("expected true or false")
-                value: Any = text.lower() in ("true", "1", "yes")
-            elif isinstance(default, (int, float, str)):
-                value = type(default)(text)
-            else:
-                value = json.loads(text) if text[:1] in "{[0123456789-" or text in ("null", "true", "false") else text
-        except ValueError as error:
-            raise InputError(f"--set {item!r}: {error}") from None
-        parsed[name] = value
-    return parsed
-
-
-def _train_location(options: dict[str, Any]) -> dict[str, Any]:
-    from stipgraph.graphmodel.location import parse_trapezoid
-    from stipgraph.graphmodel.location_train import LocationTrainConfig, run_location_train
-
-    for name in ("protocol", "subset"):
-        if click.get_current_context().get_parameter_source(name) != click.core.ParameterSource.DEFAULT:
-            raise InputError(f"--{name} does not apply to --model location (it has its own protocol)")
-    used = ("cache", "out", "obs_frames", "horizon_frames", "stride_frames", "epochs", "seed")
-    ignored = sorted(key for key, value in options.items()
-                     if key not in (*used, "model", "protocol", "subset", "trapezoid") and value not in ((), None))
-    if ignored:
-        option = "set" if ignored[0] == "overrides" else ignored[0].replace("_", "-")
-        raise InputError(f"--{option} does not apply to --model location")
-    fields = {key: options[key] for key in used if key in options}
-    if "trapezoid" in options:
-        try:
-            fields["trapezoid"] = parse_trapezoid(options["trapezoid"])
-        except ValueError as error:
-            raise InputError(f"--trapezoid: {error}") from None
-    return run_location_train(LocationTrainConfig(**fields))
-
-
-def _run_protocol(run_dir: Path) -> str | None:
-    """The protocol a run directory was trained for, read from its config.json (None if unreadable)."""
-    path = Path(run_dir) / "config.json"
-    try:
-        return json.loads(path.read_text()).get("protocol")
-    except (OSError, ValueError, AttributeError):
-        return None
 
 
 @main.command("eval")
@@ -342,14 +276,7 @@ def evaluate(**options: Any) -> None:
     from stipgraph.graphmodel import evaluate as evaluation
     from stipgraph.graphmodel.config import EvalConfig
 
-    options = {key: value for key, value in options.items() if value is not None}
-    if _run_protocol(options["checkpoint"]) == "location":
-        from stipgraph.graphmodel.location_train import run_location_eval
-
-        result = run_location_eval(cache=options["cache"], run_dir=options["checkpoint"], split=options["split"],
-                                   horizon=options.get("horizon_frames"), json_out=options.get("json_out"))
-    else:
-        result = evaluation.run(EvalConfig(**options))
+    result = evaluation.run(EvalConfig(**{key: value for key, value in options.items() if value is not None}))
     click.echo(format_metrics(result))
     if options.get("json_out"):
         click.echo(f"metrics written to {options['json_out']}")
@@ -421,7 +348,7 @@ def pretrain(no_progress: bool, **options: Any) -> None:
 @guarded
 def check_cache_command(cache: Path) -> None:
     """Verify every checksum of a cache and its Parquet index against the HDF5 arrays."""
-    from stipgraph.graphmodel.check_cache import check_cache
+    from stipgraph.cache.check import check_cache
 
     report = check_cache(cache)
     for line in report.lines():
@@ -436,7 +363,7 @@ def check_cache_command(cache: Path) -> None:
 @guarded
 def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
     """Join the caches of `features --shard i/n` runs into one cache."""
-    from stipgraph.extract.merge import merge_caches
+    from stipgraph.cache.merge import merge_caches
 
     path = merge_caches(list(shards), out)
     click.echo(f"merged {len(shards)} shards into {path}")
@@ -456,7 +383,7 @@ def synth(dataset_format: str, out: Path, videos: int, frames: int | None, seed:
           overwrite: bool) -> None:
     """Write a synthetic road-scene dataset (real videos, real annotation formats).
 
-    Pedestrians cross only by a rule of the scene (see stipgraph.datasets.synth_scene), so
+    Pedestrians cross only by a rule of the scene (see stipgraph.datasets.synth.scene), so
     a model can learn it. The same seed gives the same dataset.
     """
     from stipgraph.datasets.synth import generate

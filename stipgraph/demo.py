@@ -10,9 +10,10 @@ from stipgraph.sample_data import unpack_bundled_jaad
 
 def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, Any]]]:
     """Features, training and val evaluation on the bundled JAAD annotations; returns titled results."""
-    from stipgraph.extract.run import FeaturesConfig, run_features
+    from stipgraph.extract.config import FeaturesConfig
+    from stipgraph.extract.run import run_features
     from stipgraph.graphmodel import evaluate, train
-    from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+    from stipgraph.graphmodel.config import CrossingTrainConfig, EvalConfig
 
     out = Path(out)
     root = unpack_bundled_jaad(out)
@@ -24,7 +25,7 @@ def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, 
     options: dict[str, Any] = {"cache": cache, "out": run_dir, "protocol": "paper", "horizon_frames": 30}
     if epochs is not None:
         options["epochs"] = epochs
-    train.run(TrainConfig(**options))
+    train.run(CrossingTrainConfig(**options))
     metrics = evaluate.run(EvalConfig(cache=cache, checkpoint=run_dir, split="val", json_out=out / "val_paper_h30.json"))
     results.append(("paper protocol, observe 30 frames, predict 30 (the 29 default-split val videos)", metrics))
     return results

@@ -14,3 +14,8 @@ class InputError(Exception):
         self.detail = message
         parts = [p for p in (self.path, record) if p]
         super().__init__(": ".join(parts + [message]))
+
+
+def reason(error: BaseException) -> str:
+    """The first line of an exception's message (its type's name when it has none), for one-line errors."""
+    return (str(error) or type(error).__name__).splitlines()[0]

@@ -3,11 +3,10 @@ its videos, a tiny cache. Nothing here reads outside the repository and the temp
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 from typing import Callable, Sequence
-
-import os
 
 import pytest
 
@@ -41,6 +40,17 @@ def copy_jaad_videos(
     return dest
 
 
+@pytest.fixture()
+def hub_dir(tmp_path):
+    """A fresh, empty torch hub folder for one test (where weights are looked for and downloaded to)."""
+    import torch
+
+    before = torch.hub.get_dir()
+    torch.hub.set_dir(str(tmp_path / "hub"))
+    yield tmp_path / "hub"
+    torch.hub.set_dir(before)
+
+
 @pytest.fixture(scope="session")
 def jaad_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The real JAAD 2.0 annotations of the 206 default train and val videos, unpacked once per
@@ -69,7 +79,8 @@ def small_jaad_root(make_jaad_root: Callable[..., Path]) -> Path:
 @pytest.fixture(scope="session")
 def tiny_cache(small_jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A geometry cache of `small_jaad_root` written through `run_features`; treat as read-only."""
-    from stipgraph.extract.run import FeaturesConfig, run_features
+    from stipgraph.extract.config import FeaturesConfig
+    from stipgraph.extract.run import run_features
 
     out = tmp_path_factory.mktemp("tiny_cache") / "jaad.h5"
     return run_features(FeaturesConfig(dataset="jaad", root=small_jaad_root, out=out, progress=False))

@@ -149,7 +149,7 @@ def test_sample_jaad_features_read_the_bundled_annotations(tmp_path):
     result = invoke("features", "--dataset", "jaad", "--sample", "--out", out, "--no-progress")
     assert result.exit_code == 0, result.output
     assert "bundled" in result.output.splitlines()[0]
-    from stipgraph.graphmodel.cache_reader import open_cache
+    from stipgraph.cache.reader import open_cache
 
     with open_cache(out) as cache:
         assert len(cache.videos()) == 206

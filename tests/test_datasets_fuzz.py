@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import mutate, mutate_structure, nasty, oracles
 
-from stipgraph.datasets import jaad, mutate
+from stipgraph.datasets import jaad, stip_masks
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
@@ -53,8 +54,8 @@ class Targets(list):
 
 
 @pytest.fixture(scope="module")
-def sandbox(jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) -> mutate.Sandbox:
-    return mutate.Sandbox(jaad_root, tmp_path_factory.mktemp("fuzz") / "jaad")
+def sandbox(jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) -> oracles.Sandbox:
+    return oracles.Sandbox(jaad_root, tmp_path_factory.mktemp("fuzz") / "jaad")
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +66,7 @@ def targets(jaad_root: Path) -> Targets:
             relative = str(jaad.annotation_path(Path(), kind, video_id))
 
             def check(video: Video, video_id: str = video_id) -> list[str]:
-                return mutate.video_problems(video, MANIFEST) + ([] if video.video_id == video_id else ["video id"])
+                return oracles.video_problems(video, MANIFEST) + ([] if video.video_id == video_id else ["video id"])
 
             found.append(
                 Target(
@@ -81,17 +82,17 @@ def targets(jaad_root: Path) -> Targets:
         Target(
             relative,
             lambda root: jaad.read_splits(root),
-            lambda splits: mutate.split_problems(splits, videos, MANIFEST["splits"]),
+            lambda splits: oracles.split_problems(splits, videos, MANIFEST["splits"]),
             (jaad_root / relative).read_bytes(),
         )
     )
     return Targets(found)
 
 
-def run_case(sandbox: mutate.Sandbox, target: Target, data: bytes) -> mutate.Outcome:
+def run_case(sandbox: oracles.Sandbox, target: Target, data: bytes) -> oracles.Outcome:
     path = sandbox.write(target.relative, data)
     try:
-        return mutate.judge(lambda: target.read(sandbox.root), path, target.check, timeout=10.0)
+        return oracles.judge(lambda: target.read(sandbox.root), path, target.check, timeout=10.0)
     finally:
         sandbox.restore(target.relative)
 
@@ -99,14 +100,14 @@ def run_case(sandbox: mutate.Sandbox, target: Target, data: bytes) -> mutate.Out
 # ---------------------------------------------------------------- the readers under mutation
 
 
-def test_unmutated_files_parse(sandbox: mutate.Sandbox, targets: Targets) -> None:
+def test_unmutated_files_parse(sandbox: oracles.Sandbox, targets: Targets) -> None:
     for target in targets:
         outcome = run_case(sandbox, target, target.original)
         assert outcome.status == "parsed", (target.relative, outcome.problems)
 
 
 @pytest.mark.parametrize("index", range(len(VIDEOS) * 4 + 1))
-def test_every_operator_on_every_file(sandbox: mutate.Sandbox, targets: Targets, index: int) -> None:
+def test_every_operator_on_every_file(sandbox: oracles.Sandbox, targets: Targets, index: int) -> None:
     target = targets[index]
     fmt = mutate.sniff(target.original)
     failures, statuses = [], set()
@@ -123,7 +124,7 @@ def test_every_operator_on_every_file(sandbox: mutate.Sandbox, targets: Targets,
 
 @FUZZ
 @given(seed=st.integers(0, 2**63), pick=st.integers(0, 10**6))
-def test_random_mutations(sandbox: mutate.Sandbox, targets: Targets, seed: int, pick: int) -> None:
+def test_random_mutations(sandbox: oracles.Sandbox, targets: Targets, seed: int, pick: int) -> None:
     target = targets[pick % len(targets)]
     mutation = mutate.mutate(target.original, seed)
     outcome = run_case(sandbox, target, mutation.data)
@@ -134,18 +135,18 @@ VALUES = st.one_of(
     st.text(max_size=30),
     st.integers().map(str),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
-    st.sampled_from(mutate.NASTY_STRINGS),
+    st.sampled_from(nasty.NASTY_STRINGS),
     st.sampled_from(sorted({w for words in MANIFEST["vocabularies"].values() for w in words})),
 )
 
 
 @FUZZ
 @given(data=st.data())
-def test_drawn_values_in_any_field(sandbox: mutate.Sandbox, targets: Targets, data: st.DataObject) -> None:
+def test_drawn_values_in_any_field(sandbox: oracles.Sandbox, targets: Targets, data: st.DataObject) -> None:
     """Arbitrary text (control characters, huge numbers, other vocabularies' words) in 1-3 fields."""
     target = data.draw(st.sampled_from([t for t in targets if t.relative.endswith(".xml")]))
     root = ET.fromstring(target.original)
-    fields = mutate._xml_fields(root)
+    fields = mutate_structure._xml_fields(root)
     for _ in range(data.draw(st.integers(1, 3))):
         key = data.draw(st.sampled_from(sorted(fields)))
         element = data.draw(st.sampled_from(fields[key]))
@@ -165,7 +166,7 @@ def test_drawn_values_in_any_field(sandbox: mutate.Sandbox, targets: Targets, da
     corners=st.lists(st.floats(-5000, 5000, allow_nan=False), min_size=4, max_size=4),
 )
 def test_boxes_are_clipped_into_the_image(
-    sandbox: mutate.Sandbox, targets: Targets, width: int, height: int, corners: list[float]
+    sandbox: oracles.Sandbox, targets: Targets, width: int, height: int, corners: list[float]
 ) -> None:
     target = next(t for t in targets if t.relative == "annotations/video_0323.xml")
     x1, x2 = sorted(corners[:2])
@@ -181,7 +182,7 @@ def test_boxes_are_clipped_into_the_image(
         video = jaad.read_video(sandbox.root, "video_0323")
     finally:
         sandbox.restore(target.relative)
-    assert mutate.video_problems(video, MANIFEST) == []
+    assert oracles.video_problems(video, MANIFEST) == []
     clipped = (min(max(x1, 0), width), min(max(y1, 0), height), min(max(x2, 0), width), min(max(y2, 0), height))
     tracks = {t.track_id: t for t in video.tracks}
     frame = int(box.get("frame"))
@@ -306,23 +307,23 @@ BREAKAGES: dict[str, Callable[[Video], None]] = {
 
 
 def test_video_oracle_accepts_a_good_video() -> None:
-    assert mutate.video_problems(good_video(), MANIFEST) == []
+    assert oracles.video_problems(good_video(), MANIFEST) == []
 
 
 @pytest.mark.parametrize("name", sorted(BREAKAGES))
 def test_video_oracle_catches(name: str) -> None:
     video = good_video()
     BREAKAGES[name](video)
-    assert mutate.video_problems(video, MANIFEST) != []
+    assert oracles.video_problems(video, MANIFEST) != []
 
 
 def test_error_oracle_and_judge(tmp_path: Path) -> None:
     path = tmp_path / "f.xml"
-    assert mutate.error_problems(InputError("bad", path, "line 1"), path) == []
-    assert mutate.error_problems(ValueError("bad"), path) != []
-    assert mutate.error_problems(InputError("bad\nworse", path), path) != []
-    assert mutate.error_problems(InputError("bad", tmp_path / "other.xml"), path) != []
-    assert mutate.error_problems(InputError("x" * 5000, path), path) != []
+    assert oracles.error_problems(InputError("bad", path, "line 1"), path) == []
+    assert oracles.error_problems(ValueError("bad"), path) != []
+    assert oracles.error_problems(InputError("bad\nworse", path), path) != []
+    assert oracles.error_problems(InputError("bad", tmp_path / "other.xml"), path) != []
+    assert oracles.error_problems(InputError("x" * 5000, path), path) != []
 
     def raise_input() -> None:
         raise InputError("bad", path)
@@ -333,24 +334,24 @@ def test_error_oracle_and_judge(tmp_path: Path) -> None:
     def hang() -> None:
         time.sleep(5)
 
-    assert mutate.judge(raise_input, path, lambda r: []).status == "rejected"
-    assert mutate.judge(crash, path, lambda r: []).status == "failed"
-    assert mutate.judge(lambda: 1, path, lambda r: ["wrong"]).status == "failed"
-    assert mutate.judge(lambda: 1, path, lambda r: []).status == "parsed"
+    assert oracles.judge(raise_input, path, lambda r: []).status == "rejected"
+    assert oracles.judge(crash, path, lambda r: []).status == "failed"
+    assert oracles.judge(lambda: 1, path, lambda r: ["wrong"]).status == "failed"
+    assert oracles.judge(lambda: 1, path, lambda r: []).status == "parsed"
     start = time.perf_counter()
-    outcome = mutate.judge(hang, path, lambda r: [], timeout=0.2)
+    outcome = oracles.judge(hang, path, lambda r: [], timeout=0.2)
     assert outcome.status == "failed" and "hang" in outcome.problems[0]
     assert time.perf_counter() - start < 2
 
 
 def test_split_oracle() -> None:
-    assert mutate.split_problems({"v1": "train"}, ["v1"], ["train", "val"]) == []
-    assert mutate.split_problems({"v2": "train"}, ["v1"], ["train"]) != []
-    assert mutate.split_problems({"v1": "dev"}, ["v1"], ["train"]) != []
-    assert mutate.split_problems([("v1", "train")], ["v1"], ["train"]) != []
+    assert oracles.split_problems({"v1": "train"}, ["v1"], ["train", "val"]) == []
+    assert oracles.split_problems({"v2": "train"}, ["v1"], ["train"]) != []
+    assert oracles.split_problems({"v1": "dev"}, ["v1"], ["train"]) != []
+    assert oracles.split_problems([("v1", "train")], ["v1"], ["train"]) != []
 
 
-def test_sandbox_restores_files(sandbox: mutate.Sandbox, jaad_root: Path) -> None:
+def test_sandbox_restores_files(sandbox: oracles.Sandbox, jaad_root: Path) -> None:
     relative = "annotations/video_0207.xml"
     path = sandbox.write(relative, b"junk")
     assert path.read_bytes() == b"junk" and not path.is_symlink()
@@ -378,8 +379,8 @@ def copy_root(source: Path, dest: Path) -> Path:
 
 
 def expect_clean(read: Callable[[], Any], path: Path, manifest_name: str) -> None:
-    outcome = mutate.judge(
-        read, path, lambda videos: [p for v in videos for p in mutate.video_problems(v, load_manifest(manifest_name))]
+    outcome = oracles.judge(
+        read, path, lambda videos: [p for v in videos for p in oracles.video_problems(v, load_manifest(manifest_name))]
     )
     assert outcome.status != "failed", outcome.problems
 
@@ -426,7 +427,7 @@ def test_stip_npy_header_with_an_open_bracket(synthetic: dict[str, Path], tmp_pa
     data = path.read_bytes()
     path.write_bytes(data.replace(b",)", b", ", 1))  # same length; tokenize then raises TokenError
     frame = int(path.name.split("_")[0]) - 1
-    outcome = mutate.judge(lambda: stip.read_instances(root, seq, frame), path, lambda result: [])
+    outcome = oracles.judge(lambda: stip_masks.read_instances(root, seq, frame), path, lambda result: [])
     assert outcome.status != "failed", outcome.problems
 
 
@@ -474,7 +475,7 @@ def test_huge_frame_counts_are_refused_without_allocating(
 ) -> None:
     from stipgraph.datasets import pie, stip
 
-    jaad_copy = mutate.Sandbox(jaad_root, tmp_path / "jaad")
+    jaad_copy = oracles.Sandbox(jaad_root, tmp_path / "jaad")
     main = "annotations/video_0207.xml"
     jaad_copy.write(main, (jaad_root / main).read_bytes().replace(b"<size>60</size>", b"<size>2e9</size>"))
     assert read_with_memory_cap("jaad", jaad_copy.root, "video_0207").startswith(f"rejected: {jaad_copy.root / main}")

@@ -13,10 +13,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.nasty import BILLION_LAUGHS, EXTERNAL_ENTITY
+from support.oracles import error_problems, video_problems
 
 from stipgraph.datasets import jaad
 from stipgraph.datasets.manifest import load_manifest
-from stipgraph.datasets.mutate import BILLION_LAUGHS, EXTERNAL_ENTITY, error_problems, video_problems
 from stipgraph.errors import InputError
 
 MANIFEST = load_manifest("jaad")

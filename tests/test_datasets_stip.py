@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stipgraph.datasets import stip
+from stipgraph.datasets import stip, stip_masks
 from stipgraph.errors import InputError
 
 SEQ = "town_1"
@@ -92,9 +92,9 @@ def _write_instances(folder: Path) -> None:
         boxes[class_id] = np.zeros((0, 4))
     for class_id, masks in _masks().items():
         for index, mask in enumerate(masks):
-            rle = stip.rle_encode(mask)
+            rle = stip_masks.rle_encode(mask)
             if index == 0 and class_id in (4, 8):  # compressed text counts, as pycocotools writes them
-                rle = {"size": rle["size"], "counts": stip.rle_to_string(rle["counts"]).encode()}
+                rle = {"size": rle["size"], "counts": stip_masks.rle_to_string(rle["counts"]).encode()}
             segm[class_id].append(rle)
         boxes[class_id] = np.array([[np.flatnonzero(m.any(0))[0], np.flatnonzero(m.any(1))[0],
                                      np.flatnonzero(m.any(0))[-1], np.flatnonzero(m.any(1))[-1]] for m in masks], float)
@@ -175,8 +175,8 @@ def test_side_view_mapping_comes_from_configuration(root):
 
 
 def test_instances_decode_per_class(root):
-    assert stip.instance_frames(root, SEQ) == [20]
-    masks = stip.read_instances(root, SEQ, 20)
+    assert stip_masks.instance_frames(root, SEQ) == [20]
+    masks = stip_masks.read_instances(root, SEQ, 20)
     expected = _masks()
     assert sorted({c for c, _ in masks}) == [4, 8, 24, 31]
     for class_id, items in expected.items():
@@ -184,26 +184,26 @@ def test_instances_decode_per_class(root):
         assert len(got) == len(items)
         for a, b in zip(got, items):
             assert a.shape == (64, 96) and np.array_equal(a, b)
-    assert [c for c, _ in stip.read_instances(root, SEQ, 20, classes=[31, 24])] == [24, 31]
-    boxes = dict(stip.read_instance_boxes(root, SEQ, 20))
+    assert [c for c, _ in stip_masks.read_instances(root, SEQ, 20, classes=[31, 24])] == [24, 31]
+    boxes = dict(stip_masks.read_instance_boxes(root, SEQ, 20))
     assert boxes[31].tolist() == [[50, 30, 89, 49]]
-    assert {stip.class_group(c) for c in boxes} == {"pedestrian", "environment", "vehicle"}
-    assert stip.class_group(5) == "road_user" and stip.class_group(0) is None
+    assert {stip_masks.class_group(c) for c in boxes} == {"pedestrian", "environment", "vehicle"}
+    assert stip_masks.class_group(5) == "road_user" and stip_masks.class_group(0) is None
     with pytest.raises(InputError, match="no instance file"):
-        stip.read_instances(root, SEQ, 21)
+        stip_masks.read_instances(root, SEQ, 21)
 
 
 def test_rle_round_trip_by_hand():
     mask = np.array([[0, 1, 1], [0, 1, 0]], bool)  # column-major: 0 0 1 1 1 0
-    rle = stip.rle_encode(mask)
+    rle = stip_masks.rle_encode(mask)
     assert rle == {"size": [2, 3], "counts": [2, 3, 1]}
-    assert np.array_equal(stip.rle_decode(rle), mask)
+    assert np.array_equal(stip_masks.rle_decode(rle), mask)
     full = np.ones((2, 2), bool)
-    assert stip.rle_encode(full)["counts"] == [0, 4]
+    assert stip_masks.rle_encode(full)["counts"] == [0, 4]
     counts = [5, 300, 2, 70000, 1, 0, 9]
-    assert stip.rle_from_string(stip.rle_to_string(counts)) == counts
+    assert stip_masks.rle_from_string(stip_masks.rle_to_string(counts)) == counts
     with pytest.raises(ValueError, match="sum"):
-        stip.rle_decode({"size": [2, 3], "counts": [2, 3]})
+        stip_masks.rle_decode({"size": [2, 3], "counts": [2, 3]})
 
 
 def test_splits_use_the_paper_test_list_and_the_override(tmp_path):
@@ -296,14 +296,14 @@ def test_unsafe_or_corrupt_pickles_are_refused(root):
     segm = next((root / SEQ / "instances").rglob("*_segm.npy"))
     np.save(segm, np.empty(5, dtype=object), allow_pickle=True)
     with pytest.raises(InputError, match="one entry per class"):
-        stip.read_instances(root, SEQ, 20)
+        stip_masks.read_instances(root, SEQ, 20)
     bad = np.empty(38, dtype=object)
     for i in range(38):
         bad[i] = []
     bad[4] = [{"size": [64, 96], "counts": [1, 2]}]
     np.save(segm, bad, allow_pickle=True)
     with pytest.raises(InputError, match="class 4 instance 0"):
-        stip.read_instances(root, SEQ, 20)
+        stip_masks.read_instances(root, SEQ, 20)
 
 
 def test_error_in_a_merged_gt_frame_names_the_gt_file(root):
@@ -318,7 +318,7 @@ def test_corrupt_npy_header_huge_frame_key_and_huge_mask(root):
     data = segm.read_bytes()
     segm.write_bytes(data.replace(b",)", b", ", 1))
     with pytest.raises(InputError, match="unreadable .npy file") as error:
-        stip.read_instances(root, SEQ, 20)
+        stip_masks.read_instances(root, SEQ, 20)
     assert str(segm) in str(error.value)
     bad = np.empty(38, dtype=object)
     for i in range(38):
@@ -326,7 +326,7 @@ def test_corrupt_npy_header_huge_frame_key_and_huge_mask(root):
     bad[8] = [{"size": [10**6, 10**6], "counts": [10**12]}]
     np.save(segm, bad, allow_pickle=True)
     with pytest.raises(InputError, match="too large"):
-        stip.read_instances(root, SEQ, 20)
+        stip_masks.read_instances(root, SEQ, 20)
     _corrupt(root, "gt", lambda d: d["frames"].update({"999999999": []}))
     with pytest.raises(InputError, match="outside 0..999999"):
         stip.read_video(root, SEQ, source="gt")

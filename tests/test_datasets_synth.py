@@ -9,9 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from stipgraph.datasets import jaad, pie, stip
-from stipgraph.datasets.synth import generate, read_report, scene_seed
-from stipgraph.datasets.synth_scene import render_view, simulate_scene
+from stipgraph.datasets import jaad, pie, stip, stip_masks
+from stipgraph.datasets.synth import generate, read_report
+from stipgraph.datasets.synth.generate import scene_seed
+from stipgraph.datasets.synth.render import render_view
+from stipgraph.datasets.synth.scene import simulate_scene
 from stipgraph.errors import InputError
 
 FRAMES = 60
@@ -211,18 +213,18 @@ def test_stip_output_reads_back(stip_root):
 def test_stip_instances_match_the_rendered_frame(stip_root):
     (seq,) = stip.list_videos(stip_root)
     frame = 20
-    assert frame in stip.instance_frames(stip_root, seq)
+    assert frame in stip_masks.instance_frames(stip_root, seq)
     scene = simulate_scene(scene_seed(2, 0, "stip"), FRAMES, 20.0, 320, 200)
     view = render_view(scene, frame, "front")
-    masks = stip.read_instances(stip_root, seq, frame)
+    masks = stip_masks.read_instances(stip_root, seq, frame)
     expected = {(scene.agents[i - 1].class_id, int((view.instances == i).sum()))
                 for i in np.unique(view.instances) if i and scene.agents[i - 1].class_id}
     assert {(c, int(m.sum())) for c, m in masks} == expected
-    boxes = dict(stip.read_instance_boxes(stip_root, seq, frame))
+    boxes = dict(stip_masks.read_instance_boxes(stip_root, seq, frame))
     for class_id, mask in masks:
         rows, columns = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
         assert [columns[0], rows[0], columns[-1], rows[-1]] in boxes[class_id].tolist()
-    persons = stip.read_instances(stip_root, seq, frame, classes=[4])
+    persons = stip_masks.read_instances(stip_root, seq, frame, classes=[4])
     assert persons and all(c == 4 for c, _ in persons)
 
 

@@ -10,22 +10,14 @@ from stipgraph.errors import InputError
 from stipgraph.extract.encoders import (
     FEATURE_DIM,
     IMAGENET_FILE,
-    resnet18_trunk,
     file_sha256,
     imagenet_preprocessing,
     load_encoder,
+    resnet18_trunk,
 )
 
 torch.set_num_threads(1)
 SIZE = 32  # the smallest input ResNet-18 reduces to one 1x1 cell; keeps the tests fast
-
-
-@pytest.fixture()
-def hub_dir(tmp_path):
-    before = torch.hub.get_dir()
-    torch.hub.set_dir(str(tmp_path / "hub"))
-    yield tmp_path / "hub"
-    torch.hub.set_dir(before)
 
 
 def images(batch: int, seed: int = 0) -> np.ndarray:

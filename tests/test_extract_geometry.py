@@ -12,6 +12,7 @@ from stipgraph.datasets import jaad
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 from stipgraph.extract import geometry
+from stipgraph.extract.config import FeaturesConfig
 from stipgraph.extract.geometry import (
     OBJECT_CLASSES,
     OBJECT_FIELDS,
@@ -25,7 +26,6 @@ from stipgraph.extract.geometry import (
     select_objects,
     union_mask,
 )
-from stipgraph.extract.run import FeaturesConfig
 
 FEATURE_ARRAYS = (
     "frames", "boxes", "pedestrian", "object_offsets", "object_features", "object_spatial", "object_class",

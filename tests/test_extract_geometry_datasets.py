@@ -16,6 +16,7 @@ import pytest
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 from stipgraph.extract import geometry
+from stipgraph.extract.config import FeaturesConfig
 from stipgraph.extract.geometry import (
     OBJECT_CLASSES,
     OBJECT_FIELDS,
@@ -26,7 +27,8 @@ from stipgraph.extract.geometry import (
     extract_video,
     pedestrian_features,
 )
-from stipgraph.extract.run import FeaturesConfig, run_features
+from stipgraph.extract.run import run_features
+from stipgraph.graphmodel.options import train_config
 
 JAAD_SMALL_DIGEST = "df9619b178723b97320ce60218687dfcc7ea69615c39adf03b93ee6cba0be103"
 """SHA-256 of the geometry cache of `small_jaad_root` (its field lists, encoder and every video's
@@ -195,9 +197,9 @@ def test_side_camera_persons_join_the_front_graph_shifted():
 
 
 def test_geometry_canvas_matches_visual_mode(tmp_path):
+    from stipgraph.cache.spatial import spatial_vector
     from stipgraph.datasets import stip, synth
     from stipgraph.extract.segmenters import GroundTruthSegmenter
-    from stipgraph.extract.spatial import spatial_vector
     from stipgraph.extract.visual import select_objects
 
     root = synth.generate("stip", tmp_path / "stip", videos=1, seed=0, frames=30, write_videos=False)
@@ -254,7 +256,7 @@ def test_manifest_context_block_comes_first_and_a_dataset_without_any_is_refused
 def test_synthetic_geometry_features_train_and_evaluate(dataset, tmp_path):
     from stipgraph.datasets import synth
     from stipgraph.graphmodel import evaluate, train
-    from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+    from stipgraph.graphmodel.config import EvalConfig
 
     root = synth.generate(dataset, tmp_path / dataset, videos=3, seed=0, frames=40, write_videos=False)
     cache = run_features(FeaturesConfig(dataset=dataset, root=root, out=tmp_path / "cache.h5", progress=False))
@@ -272,7 +274,7 @@ def test_synthetic_geometry_features_train_and_evaluate(dataset, tmp_path):
     if dataset == "stip":  # side-camera persons sit a whole image width off the front view
         assert ((objects[:, x1] >= 1.0) | (objects[:, x2] <= 0.0)).any()
     run_dir = tmp_path / "run"
-    summary = train.run(TrainConfig(cache=cache, out=run_dir, obs_frames=8, horizon_frames=8, stride_frames=4,
+    summary = train.run(train_config(cache=cache, out=run_dir, obs_frames=8, horizon_frames=8, stride_frames=4,
                                     epochs=2, batch_size=16, hidden_size=16, edge_dim=8, progress=False))
     assert summary["train_windows"] > 0 and summary["val_windows"] > 0
     result = evaluate.run(EvalConfig(cache=cache, checkpoint=run_dir, split="val", json_out=tmp_path / "eval.json"))

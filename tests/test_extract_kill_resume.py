@@ -13,10 +13,13 @@ from pathlib import Path
 
 import pytest
 
+from stipgraph.cache.check import check_cache
+from stipgraph.cache.lock import lock_path
+from stipgraph.cache.schema import index_path
+from stipgraph.cache.writer import parts_dir
 from stipgraph.datasets import jaad
-from stipgraph.extract.cache_writer import index_path, lock_path, parts_dir
-from stipgraph.extract.run import SLOW_VIDEO_ENV, FeaturesConfig, run_features
-from stipgraph.graphmodel.check_cache import check_cache
+from stipgraph.extract.config import FeaturesConfig
+from stipgraph.extract.run import SLOW_VIDEO_ENV, run_features
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
 

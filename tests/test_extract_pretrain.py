@@ -24,7 +24,6 @@ from stipgraph.extract.pretrain import (
     VideoPlan,
     plan_windows,
     run_pretrain,
-    video_file,
     window_images,
 )
 from stipgraph.extract.segmenters import GroundTruthSegmenter
@@ -98,7 +97,7 @@ def test_window_images_match_a_direct_crop_and_are_streamed(synth_root):
     video = get_reader("jaad").read_video(synth_root, "video_0002")
     windows = plan_windows(video, obs_frames=4, horizon_frames=4, stride_frames=8, frame_step=2)
     assert windows and all(np.all(np.diff(w.rows) == 2) for w in windows)
-    plan = VideoPlan(video, video_file("jaad", synth_root, "video_0002"), windows)
+    plan = VideoPlan(video, get_reader("jaad").video_path(synth_root, "video_0002"), windows)
     items = list(window_images(plan, GroundTruthSegmenter(), SIZE))
     assert sorted(id(w) for w, _, _ in items) == sorted(id(w) for w in windows)
     ends = [int(w.frames[-1]) for w, _, _ in items]

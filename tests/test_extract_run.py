@@ -16,12 +16,16 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from stipgraph.cache import lock as cache_lock
+from stipgraph.cache import writer as cache_writer
+from stipgraph.cache.lock import lock_path
+from stipgraph.cache.reader import open_cache
+from stipgraph.cache.schema import index_path
+from stipgraph.cache.writer import parts_dir
 from stipgraph.datasets import jaad
 from stipgraph.errors import InputError
-from stipgraph.extract import cache_writer
-from stipgraph.extract.cache_writer import index_path, lock_path, parts_dir
-from stipgraph.extract.run import FeaturesConfig, run_features
-from stipgraph.graphmodel.cache_reader import open_cache
+from stipgraph.extract.config import FeaturesConfig
+from stipgraph.extract.run import run_features
 
 
 def cfg(root, out, **options) -> FeaturesConfig:
@@ -366,12 +370,12 @@ def test_real_full_disk_at_assembly_keeps_the_old_cache_and_every_part(
 
 def test_full_disk_for_the_lock_or_the_manifest_is_one_input_error(small_jaad_root, tmp_path, monkeypatch):
     out = tmp_path / "c.h5"
-    monkeypatch.setattr(cache_writer, "_write_atomic", _no_space)
+    monkeypatch.setattr(cache_writer, "write_bytes_atomic", _no_space)
     with pytest.raises(InputError, match="No space left on device") as error:
         run_features(cfg(small_jaad_root, out))
     assert str(parts_dir(out)) in str(error.value) and not lock_path(out).exists()
     monkeypatch.undo()
-    monkeypatch.setattr(cache_writer.os, "open", _no_space)
+    monkeypatch.setattr(cache_lock.os, "open", _no_space)
     with pytest.raises(InputError, match="No space left on device") as error:
         run_features(cfg(small_jaad_root, out))
     assert str(lock_path(out)) in str(error.value)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from stipgraph.datasets import stip
+from stipgraph.datasets import stip_masks
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
@@ -124,7 +124,7 @@ def test_stip_instances_decode_hand_made_rle(tmp_path):
     car_rle = {"size": [3, 4], "counts": [3, 2, 6, 1]}
     light = np.zeros((3, 4), bool)
     light[0:2, 3] = True  # 9 zeros, 2 ones, 1 zero
-    light_rle = {"size": [3, 4], "counts": stip.rle_to_string([9, 2, 1])}  # compressed text counts
+    light_rle = {"size": [3, 4], "counts": stip_masks.rle_to_string([9, 2, 1])}  # compressed text counts
     sky_rle = {"size": [3, 4], "counts": [0, 12]}  # class 2 (ground animal): not an object of interest
     empty_person = {"size": [3, 4], "counts": [12]}
     write_instances(folder / "0000000003_segm.npy", {31: [car_rle], 24: [light_rle], 2: [sky_rle], 4: [empty_person]})

@@ -10,13 +10,15 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from stipgraph.cache.check import check_cache
+from stipgraph.cache.lock import lock_path
+from stipgraph.cache.merge import merge_caches
+from stipgraph.cache.reader import open_cache
+from stipgraph.cache.schema import index_path
 from stipgraph.datasets import jaad
 from stipgraph.errors import InputError
-from stipgraph.extract.cache_writer import index_path, lock_path
-from stipgraph.extract.merge import merge_caches
-from stipgraph.extract.run import FeaturesConfig, parse_shard, run_features, shard_videos
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.check_cache import check_cache
+from stipgraph.extract.config import FeaturesConfig, parse_shard, shard_videos
+from stipgraph.extract.run import run_features
 
 
 def cfg(root, out, **options) -> FeaturesConfig:

@@ -9,13 +9,27 @@ import numpy as np
 import pytest
 import torch
 
+from stipgraph.cache import writer as cache_writer
+from stipgraph.cache.spatial import spatial_vector
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
-from stipgraph.extract import cache_writer, geometry
+from stipgraph.extract import geometry
 from stipgraph.extract.encoders import load_encoder
-from stipgraph.extract.masks import box_mask, context_mask_image, pedestrian_crop, union_mask_image
-from stipgraph.extract.segmenters import CLASSES, PERSON, VEHICLE, GroundTruthSegmenter, SceneObject
-from stipgraph.extract.spatial import spatial_vector
+from stipgraph.extract.masks import (
+    box_mask,
+    context_mask_image,
+    pedestrian_crop,
+    union_mask_image,
+)
+from stipgraph.extract.run import video_part
+from stipgraph.extract.segmenters import (
+    CLASSES,
+    PERSON,
+    VEHICLE,
+    GroundTruthSegmenter,
+    SceneObject,
+)
+from stipgraph.extract.video import iter_frames
 from stipgraph.extract.visual import (
     VIEW_OFFSETS,
     SideView,
@@ -26,7 +40,7 @@ from stipgraph.extract.visual import (
     stip_side_views,
     visual_feature_mode,
 )
-from stipgraph.extract.video import iter_frames
+from stipgraph.io import canonical_json
 
 torch.set_num_threads(1)
 WIDTH, HEIGHT, N_FRAMES, SIZE = 64, 48, 12, 32
@@ -152,8 +166,8 @@ def test_layout_matches_the_cache_writer_and_geometry(scene, tmp_path):
 
     mode = visual_feature_mode(lambda v: path, GroundTruthSegmenter(), encoder, mask_encoder, max_objects=2)
     assert mode.object_classes == CLASSES and len(mode.pedestrian_fields) == 512
-    parts = cache_writer.open_parts(tmp_path / "x.h5.parts", cache_writer.canonical_json({"t": 1}))
-    cache_writer.write_video_part(parts, video, features, mode, "digest")
+    parts = cache_writer.open_parts(tmp_path / "x.h5.parts", canonical_json({"t": 1}))
+    cache_writer.write_video_part(parts, video_part(video), features, mode, "digest")
 
 
 def test_features_are_the_encoders_of_the_crops(scene):
@@ -317,8 +331,8 @@ def test_synthetic_jaad_video_end_to_end(tmp_path):
     encoder = load_encoder("random", input_size=SIZE)
     mode = visual_feature_mode(lambda v: path, GroundTruthSegmenter(), encoder, encoder, max_objects=3, batch_size=16)
     features = mode.extract_video(video)
-    parts = cache_writer.open_parts(tmp_path / "x.h5.parts", cache_writer.canonical_json({"t": 1}))
-    cache_writer.write_video_part(parts, video, features, mode, "digest")
+    parts = cache_writer.open_parts(tmp_path / "x.h5.parts", canonical_json({"t": 1}))
+    cache_writer.write_video_part(parts, video_part(video), features, mode, "digest")
     assert set(features["tracks"]) == {t.track_id for t in video.tracks}
     table = geometry.build_node_table(video)
     for index, track_ in enumerate(video.tracks):
@@ -343,7 +357,7 @@ def test_synthetic_stip_three_cameras_and_instances(tmp_path):
             side_views=lambda v: all_sides,
         )
         features = mode.extract_video(video)
-        parts = cache_writer.open_parts(tmp_path / f"{segmenter.identity}.parts", cache_writer.canonical_json({"t": 1}))
-        cache_writer.write_video_part(parts, video, features, mode, "digest")
+        parts = cache_writer.open_parts(tmp_path / f"{segmenter.identity}.parts", canonical_json({"t": 1}))
+        cache_writer.write_video_part(parts, video_part(video), features, mode, "digest")
     instance_classes = np.concatenate([a["object_class"] for a in features["tracks"].values()])
     assert len(instance_classes) and set(instance_classes.tolist()) <= set(range(len(CLASSES)))

@@ -17,16 +17,20 @@ import pytest
 import torch
 from click.testing import CliRunner, Result
 
+from stipgraph.cache.lock import lock_path
+from stipgraph.cache.reader import open_cache
+from stipgraph.cache.schema import index_path
+from stipgraph.cache.writer import parts_dir
 from stipgraph.cli import main
 from stipgraph.datasets import jaad, synth
 from stipgraph.datasets.registry import get_reader
 from stipgraph.extract import geometry
-from stipgraph.extract.cache_writer import index_path, lock_path, parts_dir
+from stipgraph.extract.config import FeaturesConfig, config_json
 from stipgraph.extract.encoders import IMAGENET_FILE
-from stipgraph.extract.run import FeaturesConfig, config_json, run_features
+from stipgraph.extract.run import run_features
 from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+from stipgraph.graphmodel.config import EvalConfig
+from stipgraph.graphmodel.options import train_config
 
 torch.set_num_threads(1)
 FRAMES, WIDTH, HEIGHT, SIZE, MAX_OBJECTS = 24, 160, 96, 64, 2
@@ -128,7 +132,7 @@ def test_visual_cache_then_train_and_eval(built, dataset, tmp_path):
         assert track.pedestrian.shape[1] == 512 and track.pedestrian.any()
 
     run = tmp_path / "run"
-    summary = train.run(TrainConfig(cache=cache, out=run, obs_frames=8, horizon_frames=8, stride_frames=8, epochs=1,
+    summary = train.run(train_config(cache=cache, out=run, obs_frames=8, horizon_frames=8, stride_frames=8, epochs=1,
                                     num_threads=1, progress=False))
     assert summary["best_epoch"] == 1
     metrics_file = tmp_path / "val.json"

@@ -18,14 +18,6 @@ from stipgraph.extract.weights import OFFLINE_ENV, hub_path, offline_mode, weigh
 
 
 @pytest.fixture()
-def hub_dir(tmp_path):
-    before = torch.hub.get_dir()
-    torch.hub.set_dir(str(tmp_path / "hub"))
-    yield tmp_path / "hub"
-    torch.hub.set_dir(before)
-
-
-@pytest.fixture()
 def online(monkeypatch):
     """Downloads allowed for this test (conftest forbids them for the whole session)."""
     monkeypatch.delenv(OFFLINE_ENV, raising=False)

@@ -2,30 +2,29 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from support.model_inputs import build_model, random_model_inputs, small_model_config
 
-from stipgraph.extract.spatial import spatial_vector
-from stipgraph.graphmodel.config import AUX_NAMES, ModelConfig, TrainConfig, aux_loss_weights
-from stipgraph.graphmodel.model import (
-    CONTRACT_KEYS,
-    GraphIntentModel,
+from stipgraph.cache.spatial import context_spatial_vectors, spatial_vector
+from stipgraph.errors import InputError
+from stipgraph.graphmodel.config import CrossingTrainConfig, aux_loss_weights
+from stipgraph.graphmodel.models.config import ModelConfig, architecture_config
+from stipgraph.graphmodel.models.graph import CONTRACT_KEYS, GraphIntentModel
+from stipgraph.graphmodel.models.layers import (
     box_motion,
     boxes_from_spatial,
     build_adjacency,
     build_full_adjacency,
-    build_model,
-    initialise_from,
     pairwise_spatial,
     switching_logits,
 )
-from stipgraph.graphmodel.samples import context_spatial_vectors
-
-from model_inputs import random_model_inputs, small_model_config
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.rundir import initialise_from
+from stipgraph.protocols import AUX_NAMES
 
 torch.set_num_threads(2)
 
@@ -291,25 +290,31 @@ def test_aux_loss_weights():
     with pytest.raises(ValueError, match="unknown auxiliary"):
         aux_loss_weights(1.0, {"cross": 1.0})
     with pytest.raises(ValueError):
-        TrainConfig(cache=Path("c.h5"), out=Path("o"), aux_weights={"speed": 1.0}).resolved()
+        train_config(cache=Path("c.h5"), out=Path("o"), aux_weights={"speed": 1.0}).resolved()
 
 
-def test_train_config_round_trip_and_model_config_from_train(tmp_path: Path):
-    cfg = TrainConfig(cache=tmp_path / "c.h5", out=tmp_path / "run", graph_type="fully_connected", temporal=False,
-                      features="with_object_class", init=tmp_path / "concat", aux_weights={"look": 2.0},
-                      hidden_size=24).resolved()
-    again = TrainConfig.from_dict(cfg.to_dict())
+def test_train_config_round_trip_and_model_config_from_the_architecture(tmp_path: Path):
+    cfg = train_config(cache=tmp_path / "c.h5", out=tmp_path / "run", graph_type="fully_connected", temporal=False,
+                       features="with_object_class", init=tmp_path / "concat", aux_weights={"look": 2.0},
+                       hidden_size=24).resolved()
+    assert isinstance(cfg, CrossingTrainConfig) and cfg.architecture["hidden_size"] == 24
+    again = CrossingTrainConfig.from_dict(cfg.to_dict())
     assert again == cfg and isinstance(again.init, Path)
-    identity = {"pedestrian_dim": 6, "context_dim": 4, "object_dim": 5}
-    model_cfg = ModelConfig.from_train(cfg, identity, n_object_classes=6)
+    facts = {"pedestrian_dim": 6, "context_dim": 4, "object_dim": 5, "n_object_classes": 6}
+    model_cfg = architecture_config(ModelConfig, "graph", cfg.architecture, facts, cfg.horizon_frames)
     assert (model_cfg.graph_type, model_cfg.temporal, model_cfg.features, model_cfg.hidden_size) == (
         "fully_connected", False, "with_object_class", 24)
-    assert model_cfg.n_object_classes == 6 and model_cfg.horizon_frames == 30
+    assert model_cfg.n_object_classes == 6 and model_cfg.horizon_frames == 30 and model_cfg.model == "graph"
     assert ModelConfig.from_dict(model_cfg.to_dict()) == model_cfg
-    assert ModelConfig.from_train(dataclasses.replace(cfg, features="with_context"), identity, 6).n_object_classes == 0
-    for bad in (dict(graph_type="ring"), dict(features="pose"), dict(temporal_pool="max"), dict(model="lstm")):
+    context = dict(cfg.architecture, features="with_context")
+    assert architecture_config(ModelConfig, "graph", context, facts, 30).n_object_classes == 0
+    for bad in (dict(graph_type="ring"), dict(features="pose"), dict(temporal_pool="max"), dict(graph_layers=9)):
         with pytest.raises(ValueError):
-            TrainConfig(cache=tmp_path / "c.h5", out=tmp_path / "run", **bad).resolved()
+            architecture_config(ModelConfig, "graph", bad, facts, 30)
+    with pytest.raises(ValueError, match="no setting trapezoid"):
+        architecture_config(ModelConfig, "graph", {"trapezoid": (0,) * 8}, facts, 30)
+    with pytest.raises(InputError, match="unknown model 'lstm'"):
+        train_config(cache=tmp_path / "c.h5", out=tmp_path / "run", model="lstm")
 
 
 def test_switching_logits_follow_the_two_state_formula():

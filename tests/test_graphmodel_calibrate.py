@@ -11,8 +11,10 @@ import pytest
 
 from stipgraph.errors import InputError
 from stipgraph.graphmodel import calibrate, evaluate, train
-from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+from stipgraph.graphmodel.config import EvalConfig
 from stipgraph.graphmodel.metrics import expected_calibration_error
+from stipgraph.graphmodel.options import train_config
+from stipgraph.io import sha256_file
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -74,7 +76,7 @@ def test_probability_helpers_and_reliability_bins():
 @pytest.fixture(scope="module")
 def run_dir(tiny_cache, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    train.run(TrainConfig(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, epochs=2, batch_size=32,
+    train.run(train_config(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, epochs=2, batch_size=32,
                           hidden_size=16, edge_dim=8, num_threads=1, progress=False))
     return out
 
@@ -82,7 +84,7 @@ def run_dir(tiny_cache, tmp_path_factory):
 def test_training_writes_a_val_calibration_tied_to_model_pt(run_dir):
     record = json.loads((run_dir / "calibration.json").read_text())
     assert record["fitted_on"] == "val" and record["temperature"] > 0
-    assert record["fingerprint"] == evaluate.file_digest(run_dir / "model.pt")
+    assert record["fingerprint"] == sha256_file(run_dir / "model.pt")
     assert (record["protocol"], record["horizon"]) == ("paper", 6)
 
 

@@ -6,14 +6,15 @@ import json
 
 import pytest
 from click.testing import CliRunner
+from support.windows import classical_probabilities, probabilities_of, samples_of
 
+from stipgraph.cache.reader import open_cache
 from stipgraph.cli import main
-from stipgraph.graphmodel import baselines, evaluate, train
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+from stipgraph.graphmodel import evaluate, train
+from stipgraph.graphmodel.config import EvalConfig
 from stipgraph.graphmodel.ensemble import run_ensemble
-from stipgraph.graphmodel.evaluate import load_model, predict_probabilities, split_metrics, split_windows
-from stipgraph.graphmodel.samples import SampleSet
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.tasks.crossing import split_metrics
 
 SETTINGS = dict(obs_frames=10, horizon_frames=6, stride_frames=10, num_threads=1, progress=False)
 
@@ -22,11 +23,11 @@ SETTINGS = dict(obs_frames=10, horizon_frames=6, stride_frames=10, num_threads=1
 def runs(tiny_cache, tmp_path_factory):
     folder = tmp_path_factory.mktemp("ensemble")
     graph = folder / "graph"
-    train.run(TrainConfig(cache=tiny_cache, out=graph, epochs=2, hidden_size=16, edge_dim=8, **SETTINGS))
+    train.run(train_config(cache=tiny_cache, out=graph, epochs=2, hidden_size=16, edge_dim=8, **SETTINGS))
     boosted = folder / "boosted"
-    baselines.run_classical(TrainConfig(cache=tiny_cache, out=boosted, model="boosted", **SETTINGS))
+    train.run(train_config(cache=tiny_cache, out=boosted, model="boosted", **SETTINGS))
     bench = folder / "bench"
-    baselines.run_classical(TrainConfig(cache=tiny_cache, out=bench, model="boosted", protocol="benchmark",
+    train.run(train_config(cache=tiny_cache, out=bench, model="boosted", protocol="benchmark",
                                         num_threads=1, progress=False))
     return graph, boosted, bench
 
@@ -36,9 +37,8 @@ def test_ensemble_scores_the_mean_of_its_members(tiny_cache, runs, tmp_path):
     result = run_ensemble(tiny_cache, [graph, boosted], split="val", json_out=tmp_path / "e.json", num_threads=1)
     assert json.loads((tmp_path / "e.json").read_text())["auc"] == result["auc"]
     with open_cache(tiny_cache) as cache:
-        samples = SampleSet(cache, split_windows(cache, "val", "paper", 10, 6, "beh", 10), "paper")
-    state = evaluate.torch.load(graph / "model.pt", map_location="cpu", weights_only=True)
-    mean = (predict_probabilities(load_model(state), samples, 64) + baselines.predict_classical(boosted, samples)) / 2
+        samples = samples_of(cache, "val", obs=10, horizon=6)
+    mean = (probabilities_of(graph, samples) + classical_probabilities(boosted, samples)) / 2
     expected = split_metrics("paper", samples, mean)
     for key in ("accuracy_mean", "auc", "f1", "ece", "samples"):
         assert result[key] == pytest.approx(expected[key]), key

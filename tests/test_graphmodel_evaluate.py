@@ -10,7 +10,8 @@ import torch
 
 from stipgraph.errors import InputError
 from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.config import EvalConfig, TrainConfig
+from stipgraph.graphmodel.config import EvalConfig
+from stipgraph.graphmodel.options import train_config
 
 DESIGN_KEYS = {"protocol", "split", "horizon", "samples", "accuracy_mean", "accuracy_last", "auc", "auc_benchmark",
                "f1", "precision", "recall", "ece", "onset"}
@@ -20,7 +21,7 @@ ONSET_KEYS = DESIGN_KEYS - {"protocol", "split", "horizon", "onset"}
 @pytest.fixture(scope="module")
 def run_dir(tiny_cache, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    train.run(TrainConfig(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, epochs=1, batch_size=32,
+    train.run(train_config(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, epochs=1, batch_size=32,
                           hidden_size=16, edge_dim=8, num_threads=1, progress=False))
     return out
 
@@ -116,7 +117,7 @@ def test_refuses_a_model_config_with_unknown_fields(run_dir, tiny_cache, tmp_pat
     copy = _edit_model_config(run_dir, tmp_path, lambda model: model.update(pedestrian_lstm=True))
     with pytest.raises(InputError, match="does not know: pedestrian_lstm") as error:
         evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
-    assert "model.pt" in str(error.value) and "\n" not in str(error.value)
+    assert "config.json" in str(error.value) and "\n" not in str(error.value)  # read from config.json first
 
 
 def test_refuses_a_model_config_lacking_required_fields(run_dir, tiny_cache, tmp_path):
@@ -133,9 +134,7 @@ def test_refuses_weights_that_do_not_fit_the_model_config(run_dir, tiny_cache, t
 
 
 def test_classical_runs_are_trained_and_evaluated_through_the_same_entry_points(tiny_cache, tmp_path):
-    if not evaluate.is_classical("constant_velocity"):
-        pytest.skip("no classical baselines in this version")
-    summary = train.run(TrainConfig(cache=tiny_cache, out=tmp_path, model="constant_velocity", obs_frames=10,
+    summary = train.run(train_config(cache=tiny_cache, out=tmp_path, model="constant_velocity", obs_frames=10,
                                     horizon_frames=6, num_threads=1, progress=False))
     assert summary["val"]["samples"] > 0 and not (tmp_path / "last.pt").exists()
     result = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=tmp_path, horizon_frames=3))

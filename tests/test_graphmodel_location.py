@@ -9,10 +9,22 @@ import numpy as np
 import pytest
 import torch
 from sklearn.metrics import roc_auc_score
-
+from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.location import (
+from stipgraph.graphmodel import evaluate, registry, rundir, train
+from stipgraph.graphmodel.config import EvalConfig, LocationTrainConfig
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.models.location import (
+    LocationGraphModel,
+    LocationModelConfig,
+    star_adjacency,
+)
+from stipgraph.graphmodel.tasks.location import (
+    NODE_GEOMETRY_FIELDS,
+    LocationSampleSet,
+    node_geometry,
+)
+from stipgraph.graphmodel.tasks.location_windows import (
     DEFAULT_TRAPEZOID,
     LabelledTrack,
     cumulative_targets,
@@ -24,16 +36,6 @@ from stipgraph.graphmodel.location import (
     points_in_polygon,
     polygon_distance,
     trapezoid_polygon,
-)
-from stipgraph.graphmodel.location_model import LocationGraphModel, LocationModelConfig, star_adjacency
-from stipgraph.graphmodel.location_train import (
-    NODE_GEOMETRY_FIELDS,
-    LocationSampleSet,
-    LocationTrainConfig,
-    load_location_model,
-    node_geometry,
-    run_location_eval,
-    run_location_train,
 )
 
 torch.set_num_threads(1)
@@ -220,52 +222,76 @@ def test_sample_set_inputs_never_see_labels(tiny_cache):
 
 
 def small_config(tiny_cache, out, **kwargs) -> LocationTrainConfig:
-    base = dict(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, stride_frames=10, max_nodes=4,
-                epochs=2, batch_size=32, hidden_size=16, edge_dim=8, progress=False)
+    base = dict(cache=tiny_cache, out=out, model="location", obs_frames=10, horizon_frames=6, stride_frames=10,
+                max_nodes=4, epochs=2, batch_size=32, hidden_size=16, edge_dim=8, progress=False)
     base.update(kwargs)
-    return LocationTrainConfig(**base)
+    return train_config(**base)
+
+
+def location_eval(cache, run, split="val", **options):
+    return evaluate.run(EvalConfig(cache=cache, checkpoint=run, split=split, **options))
 
 
 @pytest.fixture(scope="module")
 def trained(tiny_cache, tmp_path_factory):
     out = tmp_path_factory.mktemp("location_run")
-    return out, run_location_train(small_config(tiny_cache, out))
+    return out, train.run(small_config(tiny_cache, out))
 
 
 def test_run_directory_and_checkpoint(trained):
     out, summary = trained
-    assert {"model.pt", "config.json", "metrics.csv"} <= {p.name for p in out.iterdir()}
+    assert {"model.pt", "last.pt", "config.json", "metrics.csv", "calibration.json", "train.log"} <= {
+        p.name for p in out.iterdir()}
     with open(out / "metrics.csv") as handle:
-        assert [int(r["epoch"]) for r in csv.DictReader(handle)] == [1, 2]
+        rows = list(csv.DictReader(handle))
+    assert [int(r["epoch"]) for r in rows] == [1, 2] and rows[0]["lr"] and rows[0]["val_accuracy"]
     config = json.loads((out / "config.json").read_text())
     assert config["protocol"] == "location" and config["model"]["horizon_frames"] == 6
+    assert config["train"]["model"] == "location" and config["train"]["lr_schedule"] == "cosine"
     assert len(config["node_fields"]) == config["model"]["node_dim"]
     state = torch.load(out / "model.pt", weights_only=True)
     assert set(state) == {"state_dict", "config", "epoch"} and state["epoch"] == summary["best_epoch"]
     assert state["config"] == config
-    load_location_model(state)
-    assert summary["val"]["samples"] == summary["val_windows"] > 0
+    rundir.load_network(registry.get("location"), state, out / "model.pt")
+    assert summary["val"]["samples"] == summary["val_windows"] > 0 and summary["temperature"] > 0
+
+
+def test_location_trains_through_the_shared_trainer(tiny_cache, tmp_path, monkeypatch):
+    """Early stopping, the LR schedule, resume and the non-finite guard are the trainer's, for location too."""
+    stopped = train.run(small_config(tiny_cache, tmp_path / "stop", epochs=8, patience=1, lr=1e-9))
+    assert stopped["stopped_early"] and stopped["epochs_run"] < 8
+    whole = train.run(small_config(tiny_cache, tmp_path / "whole", epochs=3, lr_schedule="plateau"))
+    first = train.run(small_config(tiny_cache, tmp_path / "part", epochs=3, lr_schedule="plateau"))
+    again = train.run(small_config(tiny_cache, tmp_path / "part", epochs=3, lr_schedule="plateau", resume=True))
+    assert again["resumed_from"] == 3 and first["history"][-1]["val_auc"] == whole["history"][-1]["val_auc"]
+    from stipgraph.graphmodel.tasks import location
+
+    monkeypatch.setattr(location.LocationLoss, "__call__", lambda self, out, batch: out["frame_logits"].sum() * np.nan)
+    with pytest.raises(train.TrainingDiverged, match="training loss is nan at epoch 1, batch 1"):
+        train.run(small_config(tiny_cache, tmp_path / "nan"))
 
 
 def test_eval_metrics_and_horizon(trained, tiny_cache, tmp_path):
     out, summary = trained
-    result = run_location_eval(tiny_cache, out, "val", json_out=tmp_path / "m.json")
+    result = location_eval(tiny_cache, out, json_out=tmp_path / "m.json")
     assert json.loads((tmp_path / "m.json").read_text()) == json.loads(json.dumps(result))
     assert result["protocol"] == "location" and result["horizon"] == 6
     for key in ("accuracy", "auc", "auc_benchmark", "f1", "precision", "recall", "ece", "samples", "positive_rate",
-                "accuracy_mean", "accuracy_last", "onset", "baselines"):
+                "accuracy_mean", "accuracy_last", "onset", "baselines", "temperature", "ece_calibrated"):
         assert key in result
     assert result["accuracy"] == pytest.approx(summary["val"]["accuracy"])
-    shorter = run_location_eval(tiny_cache, out, "val", horizon=3)
+    shorter = location_eval(tiny_cache, out, horizon_frames=3)
     assert shorter["horizon"] == 3 and shorter["samples"] >= result["samples"]
     with pytest.raises(InputError, match="horizon"):
-        run_location_eval(tiny_cache, out, "val", horizon=7)
+        location_eval(tiny_cache, out, horizon_frames=7)
     with pytest.raises(InputError, match="split"):
-        run_location_eval(tiny_cache, out, "dev")
+        location_eval(tiny_cache, out, "dev")
+    with pytest.raises(InputError, match="--protocol does not apply to a location run"):
+        location_eval(tiny_cache, out, protocol="benchmark")
 
 
 def test_refusals(tiny_cache, tmp_path):
     with pytest.raises(InputError, match="convex"):
-        run_location_train(small_config(tiny_cache, tmp_path / "a", trapezoid=(0, 0, 1, 1, 1, 0, 0, 1)))
+        train.run(small_config(tiny_cache, tmp_path / "a", trapezoid=(0, 0, 1, 1, 1, 0, 0, 1)))
     with pytest.raises(InputError, match="no location windows"):
-        run_location_train(small_config(tiny_cache, tmp_path / "b", obs_frames=5000))
+        train.run(small_config(tiny_cache, tmp_path / "b", obs_frames=5000))

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.model import switching_branch_logits, switching_logits
-from stipgraph.graphmodel.train import WindowLoss
+from stipgraph.graphmodel.config import CrossingTrainConfig
+from stipgraph.graphmodel.models.layers import switching_branch_logits, switching_logits
+from stipgraph.graphmodel.tasks.crossing import WindowLoss
 
 B, T, K, N_AUX = 4, 3, 5, 5
 
@@ -26,7 +26,7 @@ class FixedTargets:
 
 
 def loss_of(**settings):
-    cfg = SimpleNamespace(device="cpu", observed_weight=0.0, aux_weight=0.0, aux_weights=None, **settings)
+    cfg = CrossingTrainConfig(cache="c.h5", out="run", observed_weight=0.0, aux_weight=0.0, **settings)
     return WindowLoss(cfg, FixedTargets())
 
 

@@ -14,24 +14,25 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from conftest import SMALL_TRAIN, SMALL_VAL
+
+from stipgraph.cache.reader import FeatureCache, open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import train
-from stipgraph.graphmodel.cache_reader import FeatureCache, open_cache
-from stipgraph.graphmodel.config import TrainConfig
+from stipgraph.graphmodel import engine, train
+from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.rundir import LAST_FILE
+from stipgraph.graphmodel.runlog import METRICS_FILE
+from stipgraph.graphmodel.tasks.crossing import CROSSING, WindowLoss
 
 TEST_VIDEO = SMALL_VAL[2]
 
 CHILD = """
 import json, sys
 from stipgraph.graphmodel import train
-from stipgraph.graphmodel.config import TrainConfig
+from stipgraph.graphmodel.options import train_config
 fields, options = json.loads(sys.argv[1])
-cfg = TrainConfig(**fields)
-for name, value in options.items():
-    setattr(cfg, name, value)
-train.run(cfg, resume=True)
+train.run(train_config(**fields, **options, resume=True))
 """
 """The child process: `train.run` with the options the CLI's `train --resume` passes."""
 
@@ -39,7 +40,8 @@ train.run(cfg, resume=True)
 @pytest.fixture(scope="module")
 def split_cache(make_jaad_root, tmp_path_factory) -> Path:
     """A geometry cache whose index has train, val and test videos."""
-    from stipgraph.extract.run import FeaturesConfig, run_features
+    from stipgraph.extract.config import FeaturesConfig
+    from stipgraph.extract.run import run_features
 
     root = make_jaad_root(train=SMALL_TRAIN, val=SMALL_VAL[:2], unsplit=[TEST_VIDEO])
     (root / "split_ids" / "default" / "test.txt").write_text(f"{TEST_VIDEO}\n")
@@ -57,12 +59,9 @@ def fields(cache: Path, out: Path, **kwargs) -> dict:
     return base
 
 
-def config(cache: Path, out: Path, options: dict | None = None, **kwargs) -> TrainConfig:
-    """A TrainConfig with optional training settings set as attributes (declared or not by config.py)."""
-    cfg = TrainConfig(**fields(cache, out, **kwargs))
-    for name, value in (options or {}).items():
-        setattr(cfg, name, value)
-    return cfg
+def config(cache: Path, out: Path, options: dict | None = None, resume: bool = False, **kwargs) -> TrainConfig:
+    """A training config with the training settings `options` on top of `kwargs`."""
+    return train_config(**fields(cache, out, **kwargs), **(options or {}), resume=resume)
 
 
 def metric_rows(path: Path) -> list[dict]:
@@ -85,7 +84,7 @@ def kill_after_epochs(process: subprocess.Popen, out: Path, epochs: int, delay: 
                       timeout: float = 180.0) -> int:
     """SIGKILL `process` `delay` seconds after metrics.csv shows `epochs` epochs; returns the epochs on disk."""
     deadline = time.monotonic() + timeout
-    metrics = out / train.METRICS_FILE
+    metrics = out / METRICS_FILE
     while not metrics.is_file() or len(metric_rows(metrics)) < epochs:
         if process.poll() is not None:
             pytest.fail(f"training ended (rc {process.returncode}) before it could be killed: "
@@ -101,7 +100,7 @@ def kill_after_epochs(process: subprocess.Popen, out: Path, epochs: int, delay: 
     process.wait()
     process.stderr.close()
     assert process.returncode == -signal.SIGKILL
-    return int(torch.load(out / train.LAST_FILE, weights_only=True)["epoch"])
+    return int(torch.load(out / LAST_FILE, weights_only=True)["epoch"])
 
 
 def assert_same_state(a: dict, b: dict) -> None:
@@ -131,7 +130,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(split_cache, tmp_path, 
     assert on_disk < reference["epochs_run"]
     assert not (out / "calibration.json").exists()
 
-    resumed = train.run(config(split_cache, out, options, epochs=epochs), resume=True)
+    resumed = train.run(config(split_cache, out, options, epochs=epochs, resume=True))
     assert resumed["resumed_from"] == on_disk
     assert resumed["val"] == reference["val"]
     assert resumed["best_epoch"] == reference["best_epoch"]
@@ -159,7 +158,7 @@ def test_last_state_loads_with_weights_only_and_resuming_a_finished_run_trains_n
     assert last["rng"]["numpy"]["bit_generator"] == "PCG64" and isinstance(last["rng"]["torch"], torch.Tensor)
     assert last["config"] == json.loads((tmp_path / "config.json").read_text())
     weights = (tmp_path / "model.pt").read_bytes()
-    again = train.run(config(split_cache, tmp_path, epochs=2), resume=True)
+    again = train.run(config(split_cache, tmp_path, epochs=2, resume=True))
     assert (tmp_path / "model.pt").read_bytes() == weights
     assert without_seconds(again["history"]) == without_seconds(first["history"])
     assert again["val"] == first["val"] and again["temperature"] == first["temperature"]
@@ -168,11 +167,11 @@ def test_last_state_loads_with_weights_only_and_resuming_a_finished_run_trains_n
 def test_resume_refuses_other_settings_and_starts_afresh_without_state(split_cache, tmp_path):
     train.run(config(split_cache, tmp_path, epochs=1))
     with pytest.raises(InputError, match=r"cannot resume with other settings \(lr 0.001 -> 0.01\)"):
-        train.run(config(split_cache, tmp_path, epochs=1, lr=0.01), resume=True)
+        train.run(config(split_cache, tmp_path, epochs=1, lr=0.01, resume=True))
     with pytest.raises(InputError, match="patience 5 -> 1"):
-        train.run(config(split_cache, tmp_path, {"patience": 1}, epochs=1), resume=True)
+        train.run(config(split_cache, tmp_path, {"patience": 1}, epochs=1, resume=True))
     fresh = tmp_path / "fresh"
-    summary = train.run(config(split_cache, fresh, epochs=1), resume=True)
+    summary = train.run(config(split_cache, fresh, epochs=1, resume=True))
     assert summary["resumed_from"] is None and summary["epochs_run"] == 1
     assert "no last.pt: started afresh" in (fresh / "train.log").read_text()
 
@@ -187,7 +186,7 @@ def test_fresh_start_replaces_the_previous_runs_state(split_cache, tmp_path):
 
 def test_early_stopping_after_patience_epochs(split_cache, tmp_path, monkeypatch):
     scores = iter([(0.9, 0.9), (0.8, 0.8), (0.7, 0.7), (0.95, 0.95)])
-    monkeypatch.setattr(train, "_score", lambda metrics: next(scores))
+    monkeypatch.setattr(CROSSING, "score", lambda metrics: next(scores))
     summary = train.run(config(split_cache, tmp_path, {"patience": 2}, epochs=10))
     assert summary["stopped_early"] and summary["epochs_run"] == 3 and summary["best_epoch"] == 1
     assert torch.load(tmp_path / "model.pt", weights_only=True)["epoch"] == 1
@@ -195,7 +194,7 @@ def test_early_stopping_after_patience_epochs(split_cache, tmp_path, monkeypatch
 
 
 def test_non_finite_loss_stops_with_one_line_and_keeps_the_last_good_epoch(split_cache, tmp_path, monkeypatch):
-    epochs, real_epoch, real_loss = [0], train.train_one_epoch, train.WindowLoss.__call__
+    epochs, real_epoch, real_loss = [0], engine.train_one_epoch, WindowLoss.__call__
     calls = {}
 
     def counting_epoch(*args, **kwargs):
@@ -209,8 +208,8 @@ def test_non_finite_loss_stops_with_one_line_and_keeps_the_last_good_epoch(split
         calls[epochs[0]] = calls.get(epochs[0], 0) + 1
         return loss * float("nan") if (epochs[0], calls[epochs[0]]) == (2, 2) else loss
 
-    monkeypatch.setattr(train, "train_one_epoch", counting_epoch)
-    monkeypatch.setattr(train.WindowLoss, "__call__", poisoned)
+    monkeypatch.setattr(engine, "train_one_epoch", counting_epoch)
+    monkeypatch.setattr(WindowLoss, "__call__", poisoned)
     with pytest.raises(train.TrainingDiverged) as error:
         train.run(config(split_cache, tmp_path, epochs=4))
     message = str(error.value)
@@ -237,13 +236,13 @@ def test_training_never_reads_the_test_split(split_cache, tmp_path, monkeypatch)
     real_targets, real_rows, real_load, real_context = (FeatureCache.track_targets, FeatureCache.rows,
                                                         FeatureCache.load_track, FeatureCache.load_context)
 
-    def rows(self, split=None, kinds=None):
-        asked.append(split)
-        return real_rows(self, split, kinds)
+    def rows(self, split=None, kinds=None, videos=None):
+        asked.extend([split] if split is None or isinstance(split, str) else split)
+        return real_rows(self, split, kinds, videos)
 
-    def track_targets(self, split=None, kinds=None):
-        asked.append(split)
-        return real_targets(self, split, kinds)
+    def track_targets(self, split=None, kinds=None, videos=None):
+        asked.extend([split] if split is None or isinstance(split, str) else split)
+        return real_targets(self, split, kinds, videos)
 
     def load_track(self, video, track):
         loaded.add(video)
@@ -258,7 +257,7 @@ def test_training_never_reads_the_test_split(split_cache, tmp_path, monkeypatch)
     monkeypatch.setattr(FeatureCache, "load_track", load_track)
     monkeypatch.setattr(FeatureCache, "load_context", load_context)
     train.run(config(split_cache, tmp_path, epochs=1))
-    assert asked and set(asked) <= set(train.TRAINING_SPLITS)
+    assert asked and set(asked) <= set(LABELLED_SPLITS)
     assert loaded and not loaded & test_videos
 
 

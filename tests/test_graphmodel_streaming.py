@@ -9,12 +9,13 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from stipgraph.cache.reader import open_cache
 from stipgraph.cli import main
 from stipgraph.graphmodel import train
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.config import TrainConfig
-from stipgraph.graphmodel.samples import RunningStats, SampleSet
-from stipgraph.graphmodel.windows import make_windows
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.tasks.crossing_samples import SampleSet
+from stipgraph.graphmodel.tasks.statistics import RunningStats
+from stipgraph.protocols import make_windows
 
 TINY_MB = 0.2
 """A budget far below the tiny cache's track bytes, so the set must stream."""
@@ -81,7 +82,7 @@ def test_streaming_holds_at_most_its_budget_and_reads_each_track_about_once(pair
 
 
 def test_training_streams_when_the_split_exceeds_its_budget(tiny_cache, tmp_path):
-    cfg = TrainConfig(cache=tiny_cache, out=tmp_path / "run", obs_frames=8, horizon_frames=5, stride_frames=7,
+    cfg = train_config(cache=tiny_cache, out=tmp_path / "run", obs_frames=8, horizon_frames=5, stride_frames=7,
                       subset="all", epochs=2, hidden_size=16, edge_dim=8, num_threads=1, progress=False,
                       resident_mb=TINY_MB)
     summary = train.run(cfg)
@@ -112,8 +113,11 @@ def test_cli_set_overrides_reach_the_run_config(tiny_cache, tmp_path):
     (["--set", "hidden_size=big"], "hidden_size=big"),
     (["--set", "out=elsewhere"], "expected NAME=VALUE"),
     (["--graph-layers", "2", "--set", "graph_layers=1"], "given twice"),
-    (["--model", "location", "--graph-layers", "1"], "--graph-layers does not apply to --model location"),
-    (["--model", "location", "--set", "dropout=0.2"], "--set does not apply to --model location"),
+    (["--model", "location", "--features", "pedestrian_only"], "--features does not apply to --model location"),
+    (["--model", "location", "--protocol", "benchmark"], "--protocol does not apply to --model location"),
+    (["--model", "location", "--set", "graph_type=fully_connected"], "the settings of --model location"),
+    (["--trapezoid", "0,1,1,1,0.6,0.6,0.4,0.6"], "--trapezoid does not apply to --model graph"),
+    (["--model", "boosted", "--set", "gate_bags=2"], "the settings of --model boosted"),
 ])
 def test_bad_overrides_are_one_clear_line(tiny_cache, tmp_path, args, message):
     result = CliRunner().invoke(main, ["train", "--cache", str(tiny_cache), "--out", str(tmp_path / "r"), *args])

@@ -8,20 +8,20 @@ import json
 
 import pytest
 import torch
+from support.windows import samples_of
 
+from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.config import TrainConfig
-from stipgraph.graphmodel.evaluate import load_model, split_windows
-from stipgraph.graphmodel.samples import SampleSet
+from stipgraph.graphmodel import registry, rundir, train
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.tasks import crossing
 
 
 def small_config(tiny_cache, out, **kwargs):
     base = dict(cache=tiny_cache, out=out, obs_frames=10, horizon_frames=6, stride_frames=10, epochs=2,
                 batch_size=32, hidden_size=16, edge_dim=8, num_threads=1, progress=False)
     base.update(kwargs)
-    return TrainConfig(**base)
+    return train_config(**base)
 
 
 @pytest.fixture(scope="module")
@@ -77,12 +77,11 @@ def test_checkpoint_loads_with_weights_only(trained, tiny_cache):
     assert set(state) == {"state_dict", "config", "epoch"}
     assert state["epoch"] == summary["best_epoch"]
     assert state["config"] == json.loads((out / "config.json").read_text())
-    model = load_model(state)
+    model = rundir.load_network(registry.get("graph"), state, out / "model.pt")
     assert "pedestrian_mean" in state["state_dict"]
     # standardisation buffers hold train-split statistics
     with open_cache(tiny_cache) as cache:
-        windows = split_windows(cache, "train", "paper", 10, 6, "beh", 10)
-        stats = SampleSet(cache, windows, "paper").feature_stats()
+        stats = samples_of(cache, "train", obs=10, horizon=6).feature_stats()
     torch.testing.assert_close(model.pedestrian_mean, torch.as_tensor(stats["pedestrian"][0]))
 
 
@@ -112,8 +111,8 @@ def test_no_train_windows_is_an_input_error(tiny_cache, tmp_path):
 
 
 def test_empty_val_is_an_input_error(tiny_cache, tmp_path, monkeypatch):
-    real = evaluate.split_windows  # train builds its sample sets through evaluate.split_sample_set
-    monkeypatch.setattr(evaluate, "split_windows",
+    real = crossing.split_windows  # train builds its sample sets through crossing.sample_set
+    monkeypatch.setattr(crossing, "split_windows",
                         lambda cache, split, *a: [] if split == "val" else real(cache, split, *a))
     with pytest.raises(InputError, match="'val'"):
         train.run(small_config(tiny_cache, tmp_path))

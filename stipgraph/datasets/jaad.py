@@ -58,6 +58,11 @@ def annotation_path(root: Path, kind: str, video_id: str) -> Path:
     return Path(root) / template.format(video=video_id)
 
 
+def video_path(root: Path, video_id: str, camera: str | None = None) -> Path:
+    """Path of the video clip of one video (JAAD has one camera; `camera` is accepted for a uniform reader API)."""
+    return Path(root) / "JAAD_clips" / f"{video_id}.mp4"
+
+
 def check_root(root: Path) -> Path:
     """Refuse a root that does not exist or has no `annotations/` folder."""
     root = Path(root)

@@ -69,8 +69,8 @@ def annotation_path(root: Path, kind: str, video_id: str) -> Path:
     return Path(root) / template.format(set=set_id, video=video)
 
 
-def video_path(root: Path, video_id: str) -> Path:
-    """Path of the video clip of one video."""
+def video_path(root: Path, video_id: str, camera: str | None = None) -> Path:
+    """Path of the video clip of one video (PIE has one camera; `camera` is accepted for a uniform reader API)."""
     set_id, video = split_video_id(video_id)
     return Path(root) / "PIE_clips" / set_id / f"{video}.mp4"
 

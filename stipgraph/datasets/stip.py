@@ -16,7 +16,7 @@ import math
 import pickle
 import re
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +37,7 @@ def _manifest() -> dict:
     return load_manifest(NAME)
 
 
-def _show(value: object, limit: int = 60) -> str:
+def show_value(value: object, limit: int = 60) -> str:
     """repr of a value for a one-line message, cut to about `limit` characters."""
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
@@ -45,7 +45,7 @@ def _show(value: object, limit: int = 60) -> str:
 
 def _label(text: str) -> str:
     """An identifier from a file as it goes into a record name: verbatim when short and printable."""
-    return text if text.isprintable() and len(text) <= 60 else _show(text)
+    return text if text.isprintable() and len(text) <= 60 else show_value(text)
 
 
 def _one_line(error: BaseException, limit: int = 200) -> str:
@@ -106,7 +106,7 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
     root = check_root(root)
     manifest = _manifest()
     if split_type not in manifest["split_types"]:
-        raise InputError(f"unknown split type {_show(split_type)}; expected one of {manifest['split_types']}")
+        raise InputError(f"unknown split type {show_value(split_type)}; expected one of {manifest['split_types']}")
     videos = list_videos(root)
     override = root / "splits.json"
     if override.exists():
@@ -130,12 +130,12 @@ def _override_splits(table: Any, videos: set[str], path: Path, split_type: str) 
     for split, names in table.items():
         record = f"{split_type}/{split}"
         if split not in splits:
-            raise InputError(f"split {_show(split)} is not one of {splits}", path, record)
+            raise InputError(f"split {show_value(split)} is not one of {splits}", path, record)
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise InputError("expected a list of sequence names", path, record)
         for name in names:
             if name not in videos:
-                raise InputError(f"names sequence {_show(name)}, which has no front-camera annotation", path, record)
+                raise InputError(f"names sequence {show_value(name)}, which has no front-camera annotation", path, record)
             result[name] = split
     return result
 
@@ -162,18 +162,18 @@ def _load_json(path: Path) -> Any:
 
 def _number(value: Any, path: Path, record: str, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(f"{name} is {_show(value)}, not a number", path, record)
+        raise InputError(f"{name} is {show_value(value)}, not a number", path, record)
     if isinstance(value, int) and abs(value) > MAX_COORDINATE:
-        raise InputError(f"{name} is {_show(value)}, not a finite coordinate", path, record)
+        raise InputError(f"{name} is {show_value(value)}, not a finite coordinate", path, record)
     number = float(value)
     if not math.isfinite(number) or abs(number) > MAX_COORDINATE:
-        raise InputError(f"{name} is {_show(value)}, not a finite coordinate", path, record)
+        raise InputError(f"{name} is {show_value(value)}, not a finite coordinate", path, record)
     return number
 
 
 def _integer_key(key: str, path: Path) -> int:
     if not re.fullmatch(r"\s*-?\d{1,9}\s*", str(key)):
-        raise InputError(f"frame key {_show(key)} is not an integer", path, f"frame {_label(str(key))}")
+        raise InputError(f"frame key {show_value(key)} is not an integer", path, f"frame {_label(str(key))}")
     number = int(key)
     if not -1 <= number < MAX_FRAMES:
         raise InputError(f"frame key {number} is outside 0..{MAX_FRAMES - 1}", path, f"frame {number}")
@@ -221,7 +221,7 @@ def _unpickle(data: bytes, path: Path) -> Any:
         raise InputError(f"unreadable pickle ({_one_line(error)})", path) from None
 
 
-def _load_npy(path: Path) -> np.ndarray:
+def load_npy(path: Path) -> np.ndarray:
     """Load a .npy file; object arrays go through the restricted unpickler."""
     if not path.exists():
         raise InputError("file is missing", path)
@@ -257,10 +257,10 @@ def read_mapping(root: Path, seq: str, camera: str) -> dict[int, int] | None:
         raise InputError(f"holds {type(mapping).__name__}, not a dict of frame indices", path)
     result: dict[int, int] = {}
     for key, value in mapping.items():
-        record = f"key {_show(key)}"
+        record = f"key {show_value(key)}"
         if isinstance(key, bool) or isinstance(value, bool) or not all(
                 isinstance(v, (int, np.integer)) or (isinstance(v, str) and v.strip().isdigit()) for v in (key, value)):
-            raise InputError(f"entry {_show(key)}: {_show(value)} is not a pair of frame indices", path, record)
+            raise InputError(f"entry {show_value(key)}: {show_value(value)} is not a pair of frame indices", path, record)
         index, frame = int(key), int(value)
         if not (0 <= index < MAX_FRAMES and 0 <= frame < MAX_FRAMES):
             raise InputError(f"entry {index}: {frame} is outside 0..{MAX_FRAMES - 1}", path, record)
@@ -318,7 +318,7 @@ def _image_size(frames: dict[int, list], origin: dict[int, Path]) -> tuple[int, 
                 height = _number(obj["height"], path, record, "height")
                 if not (1 <= width <= MAX_IMAGE_SIDE and 1 <= height <= MAX_IMAGE_SIDE) or width != int(width) \
                         or height != int(height):
-                    raise InputError(f"image size {_show(obj['width'])}x{_show(obj['height'])} is not two integers in "
+                    raise InputError(f"image size {show_value(obj['width'])}x{show_value(obj['height'])} is not two integers in "
                                      f"1..{MAX_IMAGE_SIDE}", path, record)
                 return int(width), int(height)
     return None
@@ -344,14 +344,14 @@ def _tracks(
                 raise InputError(f"box is {type(box).__name__}, not an object", path, record)
             match = obj.get("matchIds")
             if isinstance(match, bool) or not isinstance(match, (str, int)) or str(match) == "":
-                raise InputError(f"matchIds is {_show(match)}, not a track id", path, record)
+                raise InputError(f"matchIds is {show_value(match)}, not a track id", path, record)
             record = f"frame {frame} track {_label(str(match))}"
             x1, y1, x2, y2 = (_number(box.get(k), path, record, k) for k in ("x1", "y1", "x2", "y2"))
             if x2 < x1 or y2 < y1:
                 raise InputError(f"box ({x1}, {y1}, {x2}, {y2}) has negative size", path, record)
             crossed = obj.get("crossed")
             if crossed not in (True, False, 0, 1) or isinstance(crossed, float):
-                raise InputError(f"crossed is {_show(crossed)}, not true or false", path, record)
+                raise InputError(f"crossed is {show_value(crossed)}, not true or false", path, record)
             cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
             cx2, cy2 = min(max(x2, 0.0), width), min(max(y2, 0.0), height)
             if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
@@ -400,12 +400,12 @@ def read_segments(root: Path, seq: str) -> list[tuple[int, int, str]]:
             continue
         parts = [p.strip() for p in head.split("--")]
         if len(parts) != 2:
-            raise InputError(f"expected 'MM:SS -- MM:SS', got {_show(head.strip())}", path, f"line {number}")
+            raise InputError(f"expected 'MM:SS -- MM:SS', got {show_value(head.strip())}", path, f"line {number}")
         bounds = []
         for part in parts:
             match = re.fullmatch(r"(\d{1,4}):(\d{2})", part)
             if not match or int(match.group(2)) > 59:
-                raise InputError(f"time {_show(part)} is not MM:SS", path, f"line {number}")
+                raise InputError(f"time {show_value(part)} is not MM:SS", path, f"line {number}")
             bounds.append((60 * int(match.group(1)) + int(match.group(2))) * fps)
         if bounds[1] >= MAX_FRAMES:
             raise InputError(f"segment ends past frame {MAX_FRAMES - 1}", path, f"line {number}")
@@ -438,7 +438,7 @@ def read_video(
             raise InputError("no front-camera annotation file", root / video_id)
         source = available[0]
     elif source not in manifest["annotation_sources"]:
-        raise InputError(f"unknown annotation source {_show(source)}; expected one of {manifest['annotation_sources']}")
+        raise InputError(f"unknown annotation source {show_value(source)}; expected one of {manifest['annotation_sources']}")
     frames, origin, annotated = _camera_frames(root, video_id, front, source)
     path = annotation_path(root, video_id, source, front)
 
@@ -451,7 +451,7 @@ def read_video(
         if view == "front":
             continue
         if view not in manifest["view_offsets"]:
-            raise InputError(f"camera {camera} maps to unknown view {_show(view)}; expected one of "
+            raise InputError(f"camera {camera} maps to unknown view {show_value(view)}; expected one of "
                              f"{sorted(manifest['view_offsets'])}")
         side_source = next((s for s in ("gt", "raw") if annotation_path(root, video_id, s, camera).exists()), None)
         if side_source is None:
@@ -483,173 +483,3 @@ def read_video(
         scene={"segments": len(segments)},
         clipped_boxes=clipped,
     )
-
-
-# ------------------------------------------------------------------------------ instance masks
-
-
-def rle_encode(mask: np.ndarray) -> dict:
-    """COCO uncompressed RLE `{'size': [h, w], 'counts': [...]}` of a 2-D mask (column-major runs)."""
-    mask = np.asarray(mask).astype(bool)
-    if mask.ndim != 2:
-        raise ValueError("mask must be 2-D")
-    flat = mask.T.reshape(-1)
-    changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    bounds = np.concatenate([[0], changes, [flat.size]])
-    counts = np.diff(bounds).tolist()
-    if flat.size and flat[0]:
-        counts = [0] + counts
-    return {"size": [int(mask.shape[0]), int(mask.shape[1])], "counts": [int(c) for c in counts]}
-
-
-def rle_to_string(counts: list[int]) -> str:
-    """COCO's compressed text form of RLE counts (what pycocotools writes as bytes)."""
-    out = []
-    for index, count in enumerate(counts):
-        value = int(count) - (int(counts[index - 2]) if index > 2 else 0)
-        more = True
-        while more:
-            chunk = value & 0x1F
-            value >>= 5
-            more = value != -1 if chunk & 0x10 else value != 0
-            if more:
-                chunk |= 0x20
-            out.append(chr(chunk + 48))
-    return "".join(out)
-
-
-def rle_from_string(text: str | bytes) -> list[int]:
-    """Inverse of `rle_to_string`."""
-    if isinstance(text, bytes):
-        text = text.decode("ascii")
-    counts: list[int] = []
-    position = 0
-    while position < len(text):
-        value, shift, more = 0, 0, True
-        while more:
-            if position >= len(text):
-                raise ValueError("truncated RLE string")
-            chunk = ord(text[position]) - 48
-            if not 0 <= chunk < 64 or len(counts) > MAX_MASK_PIXELS:
-                raise ValueError(f"character {_show(text[position])} is not RLE text")
-            value |= (chunk & 0x1F) << shift
-            more = bool(chunk & 0x20)
-            position += 1
-            shift += 5
-            if not more and chunk & 0x10:
-                value |= -1 << shift
-        if len(counts) > 2:
-            value += counts[-2]
-        counts.append(value)
-    return counts
-
-
-def rle_decode(rle: dict) -> np.ndarray:
-    """(h, w) bool mask of a COCO RLE dict with list or compressed counts."""
-    if not isinstance(rle, dict) or "size" not in rle or "counts" not in rle:
-        raise ValueError("RLE must be a dict with size and counts")
-    size = rle["size"]
-    if (not isinstance(size, (list, tuple)) or len(size) != 2
-            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0 for v in size)):
-        raise ValueError(f"RLE size {_show(size)} is not [height, width]")
-    height, width = int(size[0]), int(size[1])
-    if height > MAX_IMAGE_SIDE or width > MAX_IMAGE_SIDE or height * width > MAX_MASK_PIXELS:
-        raise ValueError(f"RLE size {height}x{width} is too large")
-    counts = rle["counts"]
-    if isinstance(counts, (str, bytes)):
-        counts = rle_from_string(counts)
-    if not isinstance(counts, (list, tuple, np.ndarray)):
-        raise ValueError(f"RLE counts are {type(counts).__name__}")
-    counts = np.asarray(counts)
-    if counts.size and (counts.dtype.kind not in "iu" or counts.min() < 0):
-        raise ValueError("RLE counts must be non-negative integers")
-    if int(counts.sum()) != height * width:
-        raise ValueError(f"RLE counts sum to {int(counts.sum())}, not {height}x{width}")
-    values = np.arange(len(counts)) % 2 == 1
-    flat = np.repeat(values, counts.astype(np.int64))
-    return flat.reshape(width, height).T.copy()
-
-
-def _instance_folder(root: Path, seq: str) -> Path:
-    return Path(root) / seq / "instances" / f"{seq}_{_manifest()['front_camera']}.mkv"
-
-
-def _instance_file(root: Path, seq: str, frame: int, suffix: str) -> Path:
-    folder = _instance_folder(root, seq)
-    number = frame + 1
-    if folder.is_dir():
-        for segment in sorted(p for p in folder.iterdir() if p.is_dir()):
-            for name in (f"{number:010d}_{suffix}.npy", f"{number}_{suffix}.npy"):
-                if (segment / name).exists():
-                    return segment / name
-    raise InputError(f"no instance file for frame {frame} (file number {number})", folder)
-
-
-def instance_frames(root: Path, seq: str) -> list[int]:
-    """0-based 20 fps frames that have an instance file."""
-    folder = _instance_folder(root, seq)
-    if not folder.is_dir():
-        return []
-    frames = set()
-    for path in folder.glob("*/*_segm.npy"):
-        stem = path.name[: -len("_segm.npy")]
-        if stem.isdigit():
-            frames.add(int(stem) - 1)
-    return sorted(frames)
-
-
-def class_group(class_id: int) -> str | None:
-    """The object group (vehicle, road_user, environment, pedestrian) of a Mapillary class, or None."""
-    for group, members in _manifest()["object_groups"].items():
-        if class_id in members:
-            return group
-    return None
-
-
-def _per_class(array: np.ndarray, path: Path) -> list:
-    n_classes = len(_manifest()["mapillary_instance_classes"])
-    if array.ndim != 1 or len(array) != n_classes:
-        raise InputError(f"array has shape {array.shape}, expected ({n_classes},) one entry per class", path)
-    return list(array)
-
-
-def read_instances(
-    root: Path, seq: str, frame: int, classes: Iterable[int] | None = None
-) -> list[tuple[int, np.ndarray]]:
-    """Instance masks of one 0-based 20 fps front frame as (Mapillary class id, (h, w) bool mask).
-
-    `classes` keeps only those ids (default: every class with instances).
-    """
-    path = _instance_file(root, seq, frame, "segm")
-    wanted = None if classes is None else set(int(c) for c in classes)
-    result = []
-    for class_id, entry in enumerate(_per_class(_load_npy(path), path)):
-        if wanted is not None and class_id not in wanted:
-            continue
-        if entry is None:
-            continue
-        if isinstance(entry, dict):
-            entry = [entry]
-        if not isinstance(entry, (list, tuple)):
-            raise InputError(f"entry is {type(entry).__name__}, not a list of RLE masks", path, f"class {class_id}")
-        for index, rle in enumerate(entry):
-            try:
-                mask = rle_decode(rle)
-            except ValueError as error:
-                raise InputError(str(error), path, f"class {class_id} instance {index}") from None
-            result.append((class_id, mask))
-    return result
-
-
-def read_instance_boxes(root: Path, seq: str, frame: int) -> list[tuple[int, np.ndarray]]:
-    """Instance boxes of one front frame as (class id, (n, 4) float x_min, y_min, x_max, y_max)."""
-    path = _instance_file(root, seq, frame, "box")
-    result = []
-    for class_id, entry in enumerate(_per_class(_load_npy(path), path)):
-        boxes = np.asarray([] if entry is None else entry, dtype=np.float64)
-        if boxes.size == 0:
-            continue
-        if boxes.ndim != 2 or boxes.shape[1] < 4 or not np.isfinite(boxes[:, :4]).all():
-            raise InputError(f"boxes have shape {boxes.shape} or non-finite values", path, f"class {class_id}")
-        result.append((class_id, boxes[:, :4]))
-    return result

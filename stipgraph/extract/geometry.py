@@ -7,18 +7,16 @@ import math
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from stipgraph.cache.spatial import spatial_vector
+from stipgraph.cache.writer import FeatureMode
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.datasets.records import OBJECT_KINDS, Track, Video
 from stipgraph.errors import InputError
-from stipgraph.extract.cache_writer import FeatureMode
-from stipgraph.extract.spatial import spatial_vector
-
-if TYPE_CHECKING:
-    from stipgraph.extract.run import FeaturesConfig
+from stipgraph.extract.config import FeaturesConfig
 
 ENCODER = "geometry-v1"
 """Identity of these features; change it whenever a column's meaning or scaling changes."""

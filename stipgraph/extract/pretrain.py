@@ -49,10 +49,14 @@ from stipgraph.datasets.records import Video
 from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
 from stipgraph.extract.encoders import FEATURE_DIM, imagenet_preprocessing, load_encoder
-from stipgraph.extract.masks import DEFAULT_PEDESTRIAN_MARGIN, context_mask_image, pedestrian_crop
+from stipgraph.extract.masks import (
+    DEFAULT_PEDESTRIAN_MARGIN,
+    context_mask_image,
+    pedestrian_crop,
+)
 from stipgraph.extract.segmenters import Segmenter, load_segmenter
 from stipgraph.extract.video import iter_frames
-from stipgraph.graphmodel.windows import paper_windows, targets_from_track
+from stipgraph.protocols import paper_windows, targets_from_track
 
 CHECKPOINT_FILE = "encoders.pt"
 CONFIG_FILE = "config.json"
@@ -140,21 +144,6 @@ class VideoPlan:
     video: Video
     path: Path
     windows: list[WindowPlan] = field(default_factory=list)
-
-
-def video_file(dataset: str, root: Path, video_id: str) -> Path:
-    """The (front-camera) video file of one video of a dataset root."""
-    if dataset == "jaad":
-        return Path(root) / "JAAD_clips" / f"{video_id}.mp4"
-    if dataset == "stip":
-        from stipgraph.datasets import stip
-
-        return stip.video_path(root, video_id)
-    if dataset == "pie":
-        from stipgraph.datasets import pie
-
-        return pie.video_path(root, video_id)
-    raise InputError(f"unknown dataset {dataset!r}")
 
 
 def plan_windows(
@@ -361,7 +350,7 @@ def _split_plans(cfg: PretrainConfig, split: str, rng: np.random.Generator) -> l
         video = reader.read_video(cfg.root, video_id)
         windows = plan_windows(video, cfg.obs_frames, cfg.horizon_frames, cfg.stride_frames, cfg.frame_step)
         if windows:
-            plans.append(VideoPlan(video, video_file(cfg.dataset, cfg.root, video_id), windows))
+            plans.append(VideoPlan(video, get_reader(cfg.dataset).video_path(cfg.root, video_id), windows))
     total = sum(len(p.windows) for p in plans)
     if cfg.max_windows is not None and total > cfg.max_windows:
         keep = set(rng.choice(total, size=cfg.max_windows, replace=False).tolist())

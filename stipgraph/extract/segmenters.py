@@ -35,9 +35,10 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from stipgraph.datasets import stip
+from stipgraph.datasets import stip_masks
 from stipgraph.datasets.records import OBJECT_KINDS, Track, Video
 from stipgraph.errors import InputError
+from stipgraph.extract.config import SEGMENTERS
 from stipgraph.extract.encoders import file_sha256
 from stipgraph.extract.masks import box_mask, paste_mask, tight_mask
 from stipgraph.extract.weights import hub_path
@@ -173,14 +174,14 @@ class StipInstanceSegmenter:
     def frames_with_instances(self, video: Video) -> list[int]:
         """0-based frames of the video that have an instance file."""
         if video.video_id != self._video_id:
-            self._video_id, self._frames = video.video_id, frozenset(stip.instance_frames(self.root, video.video_id))
+            self._video_id, self._frames = video.video_id, frozenset(stip_masks.instance_frames(self.root, video.video_id))
         return sorted(self._frames)
 
     def segment(self, video: Video, frame_index: int, rgb: np.ndarray | None = None) -> list[SceneObject]:
         if int(frame_index) not in self.frames_with_instances(video) or not self._mapillary:
             return []
         objects = []
-        for mapillary_id, full in stip.read_instances(self.root, video.video_id, int(frame_index), self._mapillary):
+        for mapillary_id, full in stip_masks.read_instances(self.root, video.video_id, int(frame_index), self._mapillary):
             if full.shape != (video.height, video.width):
                 raise InputError(
                     f"mask of class {mapillary_id} in frame {frame_index} is {full.shape[1]}x{full.shape[0]}, "
@@ -264,7 +265,10 @@ def load_maskrcnn_segmenter(
 
     `model_options` go to `maskrcnn_resnet50_fpn` (e.g. `min_size`, `max_size`, `box_score_thresh`).
     """
-    from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights, maskrcnn_resnet50_fpn
+    from torchvision.models.detection import (
+        MaskRCNN_ResNet50_FPN_Weights,
+        maskrcnn_resnet50_fpn,
+    )
 
     path = weights_file_for(MaskRCNN_ResNet50_FPN_Weights.COCO_V1, weights_file, "COCO Mask R-CNN",
                             "--segmenter-weights", offline)
@@ -288,8 +292,6 @@ def load_maskrcnn_segmenter(
     return MaskRCNNSegmenter(model, identity, score_threshold, mask_threshold, keep, torch.device(device))
 
 
-SEGMENTERS = ("gt", "maskrcnn", "stip")
-"""Names `load_segmenter` accepts."""
 
 
 def load_segmenter(

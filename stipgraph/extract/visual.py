@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -21,13 +22,33 @@ from typing import Any
 
 import numpy as np
 
+from stipgraph.cache.spatial import spatial_vector
+from stipgraph.cache.writer import FeatureMode
 from stipgraph.datasets.records import Track, Video
+from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
-from stipgraph.extract.cache_writer import FeatureMode
-from stipgraph.extract.encoders import Encoder
-from stipgraph.extract.masks import DEFAULT_PEDESTRIAN_MARGIN, context_mask_image, pedestrian_crop, union_mask_image
-from stipgraph.extract.segmenters import CLASSES, PERSON, SceneObject, Segmenter, track_x_offset
-from stipgraph.extract.spatial import spatial_vector
+from stipgraph.extract.config import (
+    RANDOM_ENCODER_SEEDS,
+    FeaturesConfig,
+    check_visual_options,
+    front_camera,
+    stip_cameras,
+)
+from stipgraph.extract.encoders import ROLES, Encoder, load_encoder
+from stipgraph.extract.masks import (
+    DEFAULT_PEDESTRIAN_MARGIN,
+    context_mask_image,
+    pedestrian_crop,
+    union_mask_image,
+)
+from stipgraph.extract.segmenters import (
+    CLASSES,
+    PERSON,
+    SceneObject,
+    Segmenter,
+    load_segmenter,
+    track_x_offset,
+)
 from stipgraph.extract.video import iter_frames
 
 VIEW_OFFSETS = {"front": 0, "left": -1, "right": 1}
@@ -383,4 +404,37 @@ def visual_feature_mode(
             box_descriptors,
             side_views(video) if side_views is not None else (),
         ),
+    )
+
+
+def feature_mode(cfg: FeaturesConfig) -> FeatureMode:
+    """Mode 'visual': the two encoders and the segmenter, loaded once (missing or foreign weights
+    are an InputError naming the file, raised before anything is written)."""
+    check_visual_options(cfg)
+    if cfg.encoder == "imagenet":  # one set of weights serves both roles
+        shared = load_encoder("imagenet", cfg.weights, input_size=cfg.input_size, offline=cfg.offline)
+        encoders = {role: shared for role in ROLES}
+    else:
+        encoders = {
+            role: load_encoder(cfg.encoder, role=role, seed=RANDOM_ENCODER_SEEDS[role], input_size=cfg.input_size)
+            for role in ROLES
+        }
+    segmenter = load_segmenter(cfg.segmenter, weights_file=cfg.segmenter_weights, stip_root=cfg.root,
+                               **({"offline": cfg.offline} if cfg.segmenter == "maskrcnn" else {}))
+    side_views = None
+    if cfg.dataset == "stip" and cfg.three_camera:
+        side_segmenter = segmenter if cfg.segmenter == "maskrcnn" else None  # gt covers side tracks; stip: front only
+        side_views = functools.partial(stip_side_views, Path(cfg.root), camera_views=stip_cameras(cfg),
+                                       segmenter=side_segmenter)
+    reader, root, camera = get_reader(cfg.dataset), Path(cfg.root), front_camera(cfg)
+    return visual_feature_mode(
+        lambda video: reader.video_path(root, video.video_id, camera),
+        segmenter,
+        encoders["appearance"],
+        encoders["mask"],
+        max_objects=cfg.max_objects,
+        batch_size=cfg.batch_size,
+        pedestrian_margin=float(cfg.pedestrian_margin),
+        box_descriptors=bool(cfg.box_descriptors),
+        side_views=side_views,
     )

@@ -140,3 +140,12 @@ def read_calibration(path: Path) -> dict[str, Any] | None:
     if not isinstance(temperature, (int, float)) or not temperature > 0 or not math.isfinite(temperature):
         raise InputError("calibration record lacks a positive finite temperature", path=path)
     return record
+
+
+def run_calibration(task: Any, cfg: Any, samples: Any, outputs: dict[str, np.ndarray], fingerprint: str,
+                    fingerprint_file: str) -> dict[str, Any]:
+    """The calibration record of a run: temperature fitted on the task's scored logits of its val
+    `samples` (`outputs` predicted on them), keyed to the weights file by `fingerprint`."""
+    logits, labels, _ = task.calibration_data(cfg, samples, outputs)
+    return calibration_record(logits, labels, **task.describe(cfg), horizon=int(cfg.horizon_frames),
+                              windows=len(samples), fingerprint=fingerprint, fingerprint_file=fingerprint_file)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.evaluate import write_bytes_atomic
+from stipgraph.io import write_bytes_atomic
 
 
 def _figure(width: float, height: float, columns: int = 1):

@@ -1,28 +1,23 @@
-"""A feature cache and a `TrainConfig` -> a run directory: model.pt (the kept epoch), last.pt (the
-state to resume from), config.json, metrics.csv, calibration.json, train.log, and TensorBoard event
-files under tensorboard/ when the `tensorboard` package is installed.
+"""A feature cache and a `TrainConfig` -> a run directory, for every model of the registry: config.json,
+the kept model (model.pt, or model.skops for a classical model), last.pt (the state to resume from),
+metrics.csv, calibration.json, train.log, and TensorBoard event files when `tensorboard` is installed.
 
-Windows come from the `train` split of the cache index; the epoch kept is the one with the best
-validation AUC of future crossing probabilities (paper protocol: pooled over all window-frames
-1..K; benchmark: one label per window), ties and undefined AUCs broken by accuracy_mean. Only
-the train and val splits are ever read (`TRAINING_SPLITS`); the test split never is.
-
-Training stops early after `patience` epochs without a better val score; the learning rate
-follows a cosine schedule (or halves on a val-loss plateau). Every file is written atomically,
+Windows come from the `train_splits` of the cache index (by default train alone); the test split
+is never read. With val held out, the epoch kept is the one with the best val score of the task
+(crossing: AUC of the future crossing probabilities, ties by accuracy_mean), training stops early
+after `patience` epochs without a better one, and the temperature of the kept model is fitted on val
+(calibration.json); trained on train and val, every epoch runs and the last is kept. The learning
+rate follows a cosine schedule (or halves on a val-loss plateau). Every file is written atomically,
 and last.pt, rewritten after every epoch, holds everything the next epoch depends on (weights,
 optimiser, scheduler, torch and numpy RNG states, history, best-so-far), so a run killed at any
-moment and restarted with `resume` ends bit-for-bit where an uninterrupted run would. A
-non-finite loss or gradient stops training with one line naming the epoch and batch; the
-checkpoints of the last good epoch stay. After training the temperature of the kept model is
-fitted on val (calibration.json).
+moment and restarted with `resume` ends bit-for-bit where an uninterrupted run would. A non-finite
+loss or gradient stops training with one line naming the epoch and batch; the checkpoints of the
+last good epoch stay. Classical models are fitted once on the same windows.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import importlib.util
-import io
 import json
 import math
 import os
@@ -34,46 +29,23 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 from tqdm import tqdm
 
+from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import model as model_module
-from stipgraph.graphmodel.cache_reader import open_cache
-from stipgraph.graphmodel.calibrate import CALIBRATION_FILE
-from stipgraph.graphmodel.config import ModelConfig, TrainConfig, aux_loss_weights
-from stipgraph.graphmodel.evaluate import (
-    CHECKPOINT_FILE,
-    CONFIG_FILE,
-    build_model,
-    cache_identity,
-    classical_module,
-    fit_run_calibration,
-    is_classical,
-    model_inputs,
-    predict_logits,
-    predict_probabilities,
-    save_torch_atomic,
-    split_metrics,
-    split_sample_set,
-    write_bytes_atomic,
-    write_json_atomic,
-)
-from stipgraph.graphmodel.samples import TARGET_KEYS, SampleSet
+from stipgraph.graphmodel import engine, registry, rundir
+from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, run_calibration
+from stipgraph.graphmodel.config import TrainConfig
+from stipgraph.graphmodel.models import classical
+from stipgraph.graphmodel.models.config import architecture_config
+from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE
+from stipgraph.graphmodel.runlog import LOG_FILE, METRICS_FILE, TENSORBOARD_DIR, RunLog, TensorBoard, metric_columns
+from stipgraph.graphmodel.runlog import format_value as _fmt
+from stipgraph.graphmodel.runlog import write_metrics
+from stipgraph.io import write_json_atomic
 
-METRICS_FILE = "metrics.csv"
-LAST_FILE = "last.pt"
-LOG_FILE = "train.log"
-TENSORBOARD_DIR = "tensorboard"
-METRIC_COLUMNS = ("epoch", "train_loss", "val_loss", "val_auc", "val_accuracy_mean", "val_accuracy_last", "val_f1",
-                  "val_ece", "lr", "seconds", "best")
-TRAINING_SPLITS = ("train", "val")
-"""The only splits training reads; model selection never sees test."""
-LR_SCHEDULES = ("cosine", "plateau", "none")
 PLATEAU_FACTOR = 0.5
 PLATEAU_PATIENCE = 2
-OPTION_DEFAULTS: dict[str, Any] = {"patience": 5, "lr_schedule": "cosine", "min_lr": 0.0}
-"""Training settings read with getattr(cfg, name, default), so TrainConfig may or may not declare them."""
 RUNTIME_FIELDS = frozenset({"resume", "progress", "num_threads", "device", "cache", "out"})
 """TrainConfig fields a resumed run may change; every other one must match the interrupted run."""
 LAST_FORMAT = 1
@@ -88,12 +60,6 @@ class TrainingDiverged(InputError):
     """A non-finite loss or gradient; the message names the epoch and batch and the checkpoint kept."""
 
 
-class _NonFinite(Exception):
-    def __init__(self, what: str, value: float, batch: int | None):
-        super().__init__(what)
-        self.what, self.value, self.batch = what, value, batch
-
-
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch."""
     random.seed(seed)
@@ -101,166 +67,113 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def positive_weight(targets: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """Class-balancing pos_weight = negatives / positives of the known targets (1 if undefined)."""
-    values = targets[mask] if mask is not None else targets.ravel()
-    positives = float((values == 1).sum())
-    negatives = float((values == 0).sum())
-    return negatives / positives if positives > 0 and negatives > 0 else 1.0
+def resolve(cfg: TrainConfig) -> tuple[registry.ModelSpec, TrainConfig]:
+    """The model's spec and a validated config of its task's class (InputError naming what is wrong)."""
+    spec = registry.get(cfg.model)
+    if not isinstance(cfg, spec.task.config_class):
+        raise InputError(f"model {cfg.model} trains with a {spec.task.config_class.__name__}, "
+                         f"not a {type(cfg).__name__}")
+    try:
+        return spec, cfg.resolved()
+    except ValueError as error:
+        raise InputError(str(error)) from None
 
 
-def _masked_bce(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, pos_weight: torch.Tensor | None):
-    losses = F.binary_cross_entropy_with_logits(logits, targets, pos_weight=pos_weight, reduction="none")
-    mask = mask.to(losses.dtype)
-    return (losses * mask).sum() / mask.sum().clamp(min=1.0)
+@dataclasses.dataclass
+class Data:
+    """What a run reads from the cache: its sample sets and the facts its model config and run config need."""
+
+    train: Any
+    val: Any | None  # None when val is fitted on too
+    identity: dict[str, Any]
+    fps: float
+    facts: dict[str, Any]
+    run_facts: dict[str, Any]
 
 
-class WindowLoss:
-    """Future + observed_weight * observed + aux_weight * auxiliary BCE; crossing terms class-balanced.
-
-    With `onset_weight` w != 1 the future term is a weighted mean in which each onset window (one
-    not crossing at its last observed frame) counts w times: onset is derived from targets, so
-    it only weighs the loss and never reaches the model.
-
-    Without `aux_weights` the auxiliary term is one BCE pooled over every known auxiliary target;
-    with them it is the sum of per-name BCEs weighted by `config.aux_loss_weights` (total aux_weight).
-    """
-
-    def __init__(self, cfg: TrainConfig, train_set: SampleSet):
-        observed, observed_mask = train_set.observed_targets()
-        self.future_pos = torch.tensor(positive_weight(train_set.future_targets()), device=cfg.device)
-        self.observed_pos = torch.tensor(positive_weight(observed, observed_mask), device=cfg.device)
-        self.observed_weight = cfg.observed_weight
-        self.onset_weight = float(getattr(cfg, "onset_weight", 1.0))
-        self.switching_teacher = getattr(cfg, "switching_loss", "mixed") == "teacher"
-        self.aux_weight = cfg.aux_weight
-        relative = getattr(cfg, "aux_weights", None)
-        self.aux_name_weights = None if relative is None else aux_loss_weights(cfg.aux_weight, relative)
-
-    def _teacher_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Switching head trained branch by branch: the start branch on windows not crossing at the
-        last observed frame, the stay branch on those crossing, the now logit on that frame's label
-        (windows whose last label is unknown train neither branch)."""
-        future = batch["future"]
-        started, stayed = model_module.switching_branch_logits(out["hazard_logits"][:, : future.shape[1]])
-        last, known = batch["observed"][:, -1], batch["observed_mask"][:, -1]  # (B,)
-        onset = (known & (last == 0))[:, None].expand_as(future)
-        crossing = (known & (last == 1))[:, None].expand_as(future)
-        loss = _masked_bce(started, future, onset, self.future_pos) + _masked_bce(stayed, future, crossing, None)
-        return loss + _masked_bce(out["now_logits"].squeeze(-1), last, known, self.observed_pos)
-
-    def __call__(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        batch = {key: batch[key].to(self.future_pos.device) for key in TARGET_KEYS}
-        future = batch["future"]
-        logits = out["future_logits"][:, : future.shape[1]]
-        if self.switching_teacher and "hazard_logits" in out:
-            loss = self._teacher_loss(out, batch)
-        elif self.onset_weight == 1.0:
-            loss = F.binary_cross_entropy_with_logits(logits, future, pos_weight=self.future_pos)
-        else:  # onset windows (not crossing at the last observed frame) weigh more; a target used as a weight only
-            per_window = torch.where(batch["onset"], self.onset_weight, 1.0).to(logits.dtype)  # (B,)
-            elements = F.binary_cross_entropy_with_logits(logits, future, pos_weight=self.future_pos, reduction="none")
-            loss = (elements * per_window[:, None]).sum() / (per_window.sum() * future.shape[1])
-        if self.observed_weight:
-            loss = loss + self.observed_weight * _masked_bce(out["observed_logits"], batch["observed"],
-                                                             batch["observed_mask"], self.observed_pos)
-        if self.aux_name_weights is not None:
-            for column, weight in enumerate(self.aux_name_weights):
-                if weight:
-                    loss = loss + weight * _masked_bce(out["aux_logits"][..., column], batch["aux"][..., column],
-                                                       batch["aux_mask"][..., column], None)
-        elif self.aux_weight:
-            loss = loss + self.aux_weight * _masked_bce(out["aux_logits"], batch["aux"], batch["aux_mask"], None)
-        return loss
+def load_data(spec: registry.ModelSpec, cfg: TrainConfig, videos: Any = None) -> Data:
+    """The train (and, when held out, val) sample sets of a run; `videos` restricts both to those videos."""
+    task = spec.task
+    with open_cache(cfg.cache) as cache:
+        train_set = task.sample_set(cache, cfg.train_splits, cfg, videos)
+        val_set = task.sample_set(cache, "val", cfg, videos) if cfg.selects_on_val else None
+        return Data(train_set, val_set, cache.identity(), float(cache.fps), task.facts(cfg, train_set, cache),
+                    task.run_facts(cfg, train_set, cache))
 
 
-def train_one_epoch(model, train_set: SampleSet, loss_fn: WindowLoss, optimiser, cfg: TrainConfig,
-                    rng: np.random.Generator, pause: float = 0.0) -> float:
-    """One pass over shuffled training windows; returns the mean batch loss.
-
-    Raises `_NonFinite` (batch numbers from 1) before a step on a non-finite loss or gradient norm.
-    `pause` seconds of sleep follow every step (the SLOW_BATCH_ENV test hook).
-    """
-    model.train()
-    total, batches = 0.0, 0
-    for number, batch in enumerate(train_set.batches(cfg.batch_size, shuffle=True, rng=rng), 1):
-        optimiser.zero_grad()
-        loss = loss_fn(model(**model_inputs(batch, cfg.device)), batch)
-        value = loss.item()
-        if not math.isfinite(value):
-            raise _NonFinite("training loss", value, number)
-        loss.backward()
-        if cfg.grad_clip:
-            norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-            if not math.isfinite(norm):
-                raise _NonFinite("gradient norm", norm, number)
-        optimiser.step()
-        if pause:
-            time.sleep(pause)
-        total += value
-        batches += 1
-    return total / max(batches, 1)
+def run_config_of(cfg: TrainConfig, model_cfg: Any, data: Data) -> dict[str, Any]:
+    """config.json: the training and model configs, the cache identity and what the data held."""
+    return {
+        "train": {name: value for name, value in cfg.to_dict().items() if name != "resume"},  # an instruction
+        "model": model_cfg.to_dict(),
+        "cache": data.identity,
+        **data.run_facts,
+        "fps": data.fps,
+        "train_windows": len(data.train),
+        "val_windows": 0 if data.val is None else len(data.val),
+    }
 
 
-@torch.inference_mode()
-def evaluate_loss(model, samples, loss_fn, batch_size: int, device: str, inputs=model_inputs) -> float:
-    """Mean loss over a split, weighted by batch size; `inputs(batch, device)` picks the model's inputs."""
-    model.eval()
-    total = 0.0
-    for batch in samples.batches(batch_size):
-        total += loss_fn(model(**inputs(batch, device)), batch).item() * len(batch["index"])
-    return total / max(len(samples), 1)
+def run(cfg: TrainConfig) -> dict[str, Any]:
+    """Train (or fit) the model of `cfg`; returns the run summary. `cfg.resume` continues from
+    RUN/last.pt (without a last.pt it starts afresh); a fresh start removes the previous run's files."""
+    spec, cfg = resolve(cfg)
+    if not spec.neural:
+        return _fit_classical(spec, cfg)
+    return _train_network(spec, cfg)
 
 
-def _score(metrics: dict[str, Any]) -> tuple[float, float]:
-    auc = metrics.get("auc")
-    accuracy = metrics.get("accuracy_mean") or 0.0
-    return (-1.0 if auc is None else float(auc), float(accuracy))
+def _model_config(spec: registry.ModelSpec, cfg: TrainConfig, facts: dict[str, Any]) -> Any:
+    try:
+        return architecture_config(spec.config, spec.name, cfg.architecture, facts, cfg.horizon_frames)
+    except (TypeError, ValueError) as error:
+        raise InputError(str(error)) from None
 
 
-def _fmt(value: Any) -> Any:
-    return "" if value is None else (f"{value:.6f}" if isinstance(value, float) else value)
+def _fit_classical(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]:
+    """Fit a classical model on the train windows, score val; the run directory as a network's, with
+    model.skops for the kept model."""
+    started = time.perf_counter()
+    data = load_data(spec, cfg)
+    model_cfg = _model_config(spec, cfg, data.facts)
+    gate_set = None
+    if model_cfg.gate_stride is not None:  # denser train windows for the switching recogniser
+        with open_cache(cfg.cache) as cache:
+            gate_set = spec.task.sample_set(cache, cfg.train_splits,
+                                            dataclasses.replace(cfg, stride_frames=model_cfg.gate_stride))
+    if np.unique(data.train.future_targets()).size < 2:
+        raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
+    fitted = classical.fit(model_cfg, data.train, gate_set, cfg.seed, cfg.num_threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE):
+        (out / stale).unlink(missing_ok=True)
+    run_config = run_config_of(cfg, model_cfg, data)
+    write_json_atomic(out / CONFIG_FILE, run_config)
+    estimator_path = rundir.save_estimator(out / ESTIMATOR_FILE, run_config, fitted)
+    val: dict[str, Any] = {}
+    if data.val is not None:
+        predict = rundir.estimator_predictor(fitted)
+        outputs = predict(data.val, cfg.horizon_frames)
+        val = spec.task.metrics(cfg, data.val, outputs)
+        calibration = run_calibration(spec.task, cfg, data.val, outputs, rundir.sha256_file(estimator_path),
+                                      estimator_path.name)
+        calibration["epoch"] = 1
+        write_json_atomic(out / CALIBRATION_FILE, calibration)
+    seconds = time.perf_counter() - started
+    row = {"epoch": 1, "train_loss": None, "val_loss": None, "seconds": seconds, "best": 1,
+           **{f"val_{name}": val.get(name) for name in spec.task.val_columns}}
+    write_metrics(out / METRICS_FILE, [row], metric_columns(spec.task.val_columns))
+    return {"run_dir": str(out), "best_epoch": 1, "val": val, "history": [row], "train_windows": len(data.train),
+            "val_windows": 0 if data.val is None else len(data.val), "seconds": seconds}
 
 
-def training_options(cfg: TrainConfig) -> dict[str, Any]:
-    """The optional training settings of `cfg` (OPTION_DEFAULTS for those it does not declare), checked."""
-    options = {name: getattr(cfg, name, default) for name, default in OPTION_DEFAULTS.items()}
-    patience = options["patience"]
-    if patience is None:
-        options["patience"] = patience = 0
-    if isinstance(patience, bool) or not isinstance(patience, int) or patience < 0:
-        raise InputError(f"patience must be a whole number of epochs >= 0 (0: no early stopping), not {patience!r}")
-    if options["lr_schedule"] not in LR_SCHEDULES:
-        raise InputError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, not {options['lr_schedule']!r}")
-    if not 0.0 <= float(options["min_lr"]) <= float(cfg.lr):
-        raise InputError(f"min_lr must be in 0..lr ({cfg.lr}), not {options['min_lr']!r}")
-    if not float(cfg.lr) > 0 or not math.isfinite(float(cfg.lr)):
-        raise InputError(f"lr must be a positive number, not {cfg.lr!r}")
-    return options
-
-
-def model_config_for(cfg: TrainConfig, identity: dict[str, Any], n_object_classes: int = 0) -> ModelConfig:
-    """The ModelConfig of a training run: `ModelConfig.from_train` where it exists, else every
-    ModelConfig field TrainConfig shares, plus the cache's dims."""
-    from_train = getattr(ModelConfig, "from_train", None)
-    if from_train is not None:
-        try:
-            return from_train(cfg, identity, n_object_classes=n_object_classes)
-        except ValueError as error:
-            raise InputError(str(error)) from None
-    shared = {f.name for f in dataclasses.fields(ModelConfig)} & {f.name for f in dataclasses.fields(cfg)}
-    kwargs = {name: getattr(cfg, name) for name in shared}
-    kwargs.update(pedestrian_dim=identity["pedestrian_dim"], context_dim=identity["context_dim"],
-                  object_dim=identity["object_dim"])
-    return ModelConfig(**kwargs)
-
-
-def _make_scheduler(optimiser, options: dict[str, Any], epochs: int):
-    if options["lr_schedule"] == "cosine":
-        return torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=epochs, eta_min=float(options["min_lr"]))
-    if options["lr_schedule"] == "plateau":
+def _make_scheduler(optimiser, cfg: TrainConfig):
+    if cfg.lr_schedule == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=cfg.epochs, eta_min=float(cfg.min_lr))
+    if cfg.lr_schedule == "plateau":
         return torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, mode="min", factor=PLATEAU_FACTOR,
-                                                          patience=PLATEAU_PATIENCE, min_lr=float(options["min_lr"]))
+                                                          patience=PLATEAU_PATIENCE, min_lr=float(cfg.min_lr))
     return None
 
 
@@ -278,54 +191,6 @@ def _restore_rng(state: dict[str, Any]) -> np.random.Generator:
     rng = np.random.default_rng()
     rng.bit_generator.state = state["numpy"]
     return rng
-
-
-class _RunLog:
-    """train.log: one timestamped line per event, appended and flushed at once."""
-
-    def __init__(self, path: Path, fresh: bool):
-        self.path = path
-        if fresh:
-            path.write_text("")
-
-    def __call__(self, message: str) -> None:
-        with open(self.path, "a") as handle:
-            handle.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
-
-
-class _TensorBoard:
-    """Per-epoch scalars to RUN/tensorboard when `tensorboard` is importable; otherwise nothing."""
-
-    def __init__(self, folder: Path, log: _RunLog):
-        self.writer = None
-        if importlib.util.find_spec("tensorboard") is None:
-            log("tensorboard is not installed; no TensorBoard event files (metrics.csv has every epoch)")
-            return
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.writer = SummaryWriter(log_dir=str(folder))
-
-    def epoch(self, row: dict[str, Any]) -> None:
-        if self.writer is None:
-            return
-        for key in METRIC_COLUMNS:
-            if key not in ("epoch", "best") and isinstance(row.get(key), (int, float)):
-                group = "val" if key.startswith("val_") else "train"
-                self.writer.add_scalar(f"{group}/{key.removeprefix('val_')}", row[key], row["epoch"])
-        self.writer.flush()
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-
-
-def _write_metrics(path: Path, history: list[dict[str, Any]]) -> None:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(METRIC_COLUMNS)
-    for row in history:
-        writer.writerow([_fmt(row.get(column)) for column in METRIC_COLUMNS])
-    write_bytes_atomic(path, buffer.getvalue().encode())
 
 
 def _load_last(path: Path) -> dict[str, Any]:
@@ -352,99 +217,64 @@ def _check_resumable(last: dict[str, Any], train_dict: dict[str, Any], identity:
         raise InputError("cannot resume on another cache (dataset, mode, encoder or config hash differ)", path=path)
 
 
-def split_samples(cache, cfg: TrainConfig, split: str, stride_frames: int | None = None) -> SampleSet:
-    """The protocol windows of one split of an open cache as a SampleSet (`stride_frames`: the
-    paper windows' stride, default the run's); no window at all is an InputError."""
-    return split_sample_set(cache, split, cfg.protocol, cfg.obs_frames, cfg.horizon_frames, cfg.subset,
-                            cfg.stride_frames if stride_frames is None else stride_frames, cfg.resident_mb, cfg.cache)
-
-
-def _load_sets(cfg: TrainConfig) -> tuple[SampleSet, SampleSet, dict[str, Any], float]:
-    with open_cache(cfg.cache) as cache:
-        sets = {split: split_samples(cache, cfg, split) for split in TRAINING_SPLITS}
-        return sets["train"], sets["val"], cache_identity(cache), float(cache.fps)
-
-
-def _initialise(model: torch.nn.Module, source: Path, log: _RunLog) -> None:
-    initialise_from = getattr(model_module, "initialise_from", None)
-    if initialise_from is None:
-        raise InputError("init needs stipgraph.graphmodel.model.initialise_from, which this version lacks")
+def _initialise(model: torch.nn.Module, source: Path, log: RunLog) -> None:
     try:
-        names = initialise_from(model, Path(source))
+        names = rundir.initialise_from(model, Path(source))
     except (OSError, ValueError, RuntimeError) as error:
         raise InputError(f"cannot initialise from this run ({error})", path=source) from None
     log(f"initialised {len(names)} tensors from {source}")
 
 
-def _calibrate(model: torch.nn.Module, cfg: TrainConfig, val_set: SampleSet, out: Path) -> dict[str, Any]:
+def _calibrate(spec: registry.ModelSpec, model: torch.nn.Module, cfg: TrainConfig, val_set: Any,
+               out: Path) -> dict[str, Any]:
     state = torch.load(out / CHECKPOINT_FILE, map_location="cpu", weights_only=True)
     model.load_state_dict(state["state_dict"])
-    record = fit_run_calibration(lambda samples, horizon: predict_logits(model, samples, cfg.batch_size, horizon),
-                                 val_set, cfg.protocol, cfg.subset, cfg.horizon_frames, out / CHECKPOINT_FILE)
+    outputs = rundir.network_predictor(spec, model, cfg.batch_size)(val_set, cfg.horizon_frames)
+    record = run_calibration(spec.task, cfg, val_set, outputs, rundir.sha256_file(out / CHECKPOINT_FILE),
+                             CHECKPOINT_FILE)
     record["epoch"] = int(state["epoch"])
     write_json_atomic(out / CALIBRATION_FILE, record)
     return record
 
 
-def _run_classical(cfg: TrainConfig) -> dict[str, Any]:
-    Path(cfg.out, CALIBRATION_FILE).unlink(missing_ok=True)
-    return classical_module().run_classical(cfg)
-
-
-def run(cfg: TrainConfig, resume: bool | None = None) -> dict[str, Any]:
-    """Train on the train split, keep the best epoch on val; returns the run summary.
-
-    `resume` (default: `cfg.resume` if declared, else False) continues from RUN/last.pt; without a
-    last.pt it starts afresh. A fresh start removes the previous run's checkpoints.
-    """
-    if is_classical(cfg.model):
-        return _run_classical(cfg)
-    resume = bool(getattr(cfg, "resume", False)) if resume is None else bool(resume)
-    options = training_options(cfg)
-    try:
-        cfg = cfg.resolved()
-    except ValueError as error:
-        raise InputError(str(error)) from None
+def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]:
+    task = spec.task
     out = Path(cfg.out)
     last_path = out / LAST_FILE
-    train_dict = {**cfg.to_dict(), **options}
-    last = _load_last(last_path) if resume and last_path.is_file() else None
+    train_dict = cfg.to_dict()
+    last = _load_last(last_path) if cfg.resume and last_path.is_file() else None
     torch.set_num_threads(max(1, cfg.num_threads))
     seed_everything(cfg.seed)
     started = time.perf_counter()
-    train_set, val_set, identity, fps = _load_sets(cfg)
+    data = load_data(spec, cfg)
+    train_set, val_set = data.train, data.val
     load_seconds = time.perf_counter() - started
     if last is not None:
-        _check_resumable(last, train_dict, identity, last_path)
+        _check_resumable(last, train_dict, data.identity, last_path)
 
-    model_cfg = model_config_for(cfg, identity, int(getattr(train_set, "n_object_classes", 0)))
-    model = build_model(model_cfg).to(cfg.device)
+    model_cfg = _model_config(spec, cfg, data.facts)
+    model = rundir.build_network(spec, model_cfg).to(cfg.device)
     model.set_feature_stats(train_set.feature_stats())
-    loss_fn = WindowLoss(cfg, train_set)
+    loss_fn = task.loss(cfg, train_set)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = _make_scheduler(optimiser, options, cfg.epochs)
+    scheduler = _make_scheduler(optimiser, cfg)
     rng = np.random.default_rng(cfg.seed)
+    columns = metric_columns(task.val_columns)
+    patience = cfg.patience if cfg.selects_on_val else 0
 
     out.mkdir(parents=True, exist_ok=True)
-    log = _RunLog(out / LOG_FILE, fresh=last is None)
+    log = RunLog(out / LOG_FILE, fresh=last is None)
     if last is None:
-        for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE):
+        for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE, ESTIMATOR_FILE):
             (out / stale).unlink(missing_ok=True)
-        run_config = {
-            "train": train_dict,
-            "model": model_cfg.to_dict(),
-            "cache": identity,
-            "max_objects": int(train_set.max_objects),
-            "fps": fps,
-            "train_windows": len(train_set),
-            "val_windows": len(val_set),
-        }
+        run_config = run_config_of(cfg, model_cfg, data)
         write_json_atomic(out / CONFIG_FILE, run_config)
         history, best, epochs_since_best, finished, stopped_early, first_epoch = [], None, 0, False, False, 1
-        log(f"start: seed {cfg.seed}, {len(train_set)} train / {len(val_set)} val windows, {cfg.epochs} epochs, "
-            f"lr {cfg.lr} ({options['lr_schedule']}), patience {options['patience'] or 'off'}"
-            + (" (resume asked, but no last.pt: started afresh)" if resume else ""))
-        if getattr(cfg, "init", None) is not None:
+        held_out = f"{len(val_set)} val" if val_set is not None else "no val (fitted on train and val)"
+        log(f"start: seed {cfg.seed}, {len(train_set)} train / {held_out} windows, {cfg.epochs} epochs, "
+            f"lr {cfg.lr} ({cfg.lr_schedule}), patience {patience or 'off'}"
+            + (" (resume asked, but no last.pt: started afresh)" if cfg.resume else ""))
+        if cfg.init is not None:
             _initialise(model, cfg.init, log)
     else:
         run_config = last["config"]
@@ -458,10 +288,10 @@ def run(cfg: TrainConfig, resume: bool | None = None) -> dict[str, Any]:
         history, best = list(last["history"]), last["best"]
         epochs_since_best, finished, stopped_early = last["epochs_since_best"], last["finished"], last["stopped_early"]
         first_epoch = int(last["epoch"]) + 1
-        _write_metrics(out / METRICS_FILE, history)
+        write_metrics(out / METRICS_FILE, history, columns)
         log(f"resume after epoch {last['epoch']}" + (" (already finished)" if finished else ""))
 
-    tensorboard = _TensorBoard(out / TENSORBOARD_DIR, log) if not finished else None
+    tensorboard = TensorBoard(out / TENSORBOARD_DIR, log, columns) if not finished else None
     slow, pause = (float(os.environ.get(name) or 0) for name in (SLOW_EPOCH_ENV, SLOW_BATCH_ENV))
     epoch = first_epoch - 1
     try:
@@ -471,48 +301,53 @@ def run(cfg: TrainConfig, resume: bool | None = None) -> dict[str, Any]:
         for epoch in bar:
             epoch_start = time.perf_counter()
             lr = float(optimiser.param_groups[0]["lr"])
-            train_loss = train_one_epoch(model, train_set, loss_fn, optimiser, cfg, rng, pause)
-            val_loss = evaluate_loss(model, val_set, loss_fn, cfg.batch_size, cfg.device)
-            if not math.isfinite(val_loss):
-                raise _NonFinite("validation loss", val_loss, None)
-            val = split_metrics(cfg.protocol, val_set, predict_probabilities(model, val_set, cfg.batch_size))
-            score = _score(val)
-            improved = best is None or score > tuple(best["score"])
+            train_loss = engine.train_one_epoch(model, train_set, loss_fn, optimiser, task.inputs, cfg.batch_size,
+                                                cfg.device, cfg.grad_clip, rng, pause)
+            if val_set is not None:
+                val_loss = engine.evaluate_loss(model, val_set, loss_fn, task.inputs, cfg.batch_size, cfg.device)
+                if not math.isfinite(val_loss):
+                    raise engine.NonFinite("validation loss", val_loss, None)
+                outputs = engine.predict(model, val_set, task.inputs, task.output_keys, cfg.batch_size)
+                val = task.metrics(cfg, val_set, outputs)
+                score = task.score(val)
+                improved = best is None or score > tuple(best["score"])
+            else:  # fitted on val too: nothing to select on, the last epoch is kept
+                val_loss, val, score, improved = None, {}, (float(epoch), 0.0), True
             if improved:
                 best, epochs_since_best = {"epoch": epoch, "score": list(score), "val": val}, 0
-                save_torch_atomic({"state_dict": model.state_dict(), "config": run_config, "epoch": epoch},
+                rundir.save_torch({"state_dict": model.state_dict(), "config": run_config, "epoch": epoch},
                                   out / CHECKPOINT_FILE)
             else:
                 epochs_since_best += 1
             if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
-                scheduler.step(val_loss)
+                scheduler.step(val_loss if val_loss is not None else train_loss)
             elif scheduler is not None:
                 scheduler.step()
-            stopped_early = bool(options["patience"]) and epochs_since_best >= options["patience"]
+            stopped_early = bool(patience) and epochs_since_best >= patience
             finished = stopped_early or epoch == cfg.epochs
-            row = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_auc": val["auc"],
-                   "val_accuracy_mean": val["accuracy_mean"], "val_accuracy_last": val["accuracy_last"],
-                   "val_f1": val["f1"], "val_ece": val["ece"], "lr": lr,
+            row = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                   **{f"val_{name}": val.get(name) for name in task.val_columns}, "lr": lr,
                    "seconds": time.perf_counter() - epoch_start, "best": int(improved)}
             history.append(row)
-            save_torch_atomic({
+            rundir.save_torch({
                 "format": LAST_FORMAT, "epoch": epoch, "config": run_config, "model": model.state_dict(),
                 "optimiser": optimiser.state_dict(),
                 "scheduler": None if scheduler is None else scheduler.state_dict(),
                 "rng": _rng_state(rng), "history": history, "best": best, "epochs_since_best": epochs_since_best,
                 "finished": finished, "stopped_early": stopped_early,
             }, last_path)
-            _write_metrics(out / METRICS_FILE, history)
+            write_metrics(out / METRICS_FILE, history, columns)
             tensorboard.epoch(row)
-            log(f"epoch {epoch}: train loss {train_loss:.4f}, val loss {val_loss:.4f}, val auc {_fmt(val['auc'])}"
+            val_text = "-" if val_loss is None else f"{val_loss:.4f}"
+            log(f"epoch {epoch}: train loss {train_loss:.4f}, val loss {val_text}, val auc {_fmt(val.get('auc'))}"
                 + (" (kept)" if improved else ""))
-            bar.set_postfix(loss=f"{train_loss:.3f}", val_auc="-" if val["auc"] is None else f"{val['auc']:.3f}")
+            bar.set_postfix(loss=f"{train_loss:.3f}", val_auc="-" if val.get("auc") is None else f"{val['auc']:.3f}")
             if slow:
                 time.sleep(slow)
             if stopped_early:
                 log(f"early stop: no better val score for {epochs_since_best} epochs")
                 break
-    except _NonFinite as problem:
+    except engine.NonFinite as problem:
         where = f"epoch {epoch}, batch {problem.batch}" if problem.batch is not None else f"epoch {epoch}"
         kept = (f"kept {LAST_FILE} of epoch {epoch - 1} and {CHECKPOINT_FILE} of epoch {best['epoch']}"
                 if best is not None else "no epoch finished, nothing kept")
@@ -524,9 +359,14 @@ def run(cfg: TrainConfig, resume: bool | None = None) -> dict[str, Any]:
         if tensorboard is not None:
             tensorboard.close()
 
-    calibration = _calibrate(model, cfg, val_set, out)
-    log(f"done: kept epoch {best['epoch']}; temperature {calibration['temperature']:.4f} fitted on val "
-        f"(ECE {_fmt(calibration['ece_before'])} -> {_fmt(calibration['ece_after'])})")
+    temperature = None
+    if val_set is not None:
+        calibration = _calibrate(spec, model, cfg, val_set, out)
+        temperature = calibration["temperature"]
+        log(f"done: kept epoch {best['epoch']}; temperature {calibration['temperature']:.4f} fitted on val "
+            f"(ECE {_fmt(calibration['ece_before'])} -> {_fmt(calibration['ece_after'])})")
+    else:
+        log(f"done: kept the last epoch, {best['epoch']}; no val held out, so no temperature fitted")
     return {
         "run_dir": str(out),
         "best_epoch": best["epoch"],
@@ -534,10 +374,10 @@ def run(cfg: TrainConfig, resume: bool | None = None) -> dict[str, Any]:
         "history": history,
         "epochs_run": len(history),
         "stopped_early": stopped_early,
-        "temperature": calibration["temperature"],
+        "temperature": temperature,
         "resumed_from": None if last is None else int(last["epoch"]),
         "train_windows": len(train_set),
-        "val_windows": len(val_set),
+        "val_windows": 0 if val_set is None else len(val_set),
         "load_seconds": load_seconds,
         "seconds": time.perf_counter() - started,
     }

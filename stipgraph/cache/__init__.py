@@ -1,0 +1,1 @@
+"""The feature cache, the contract between the stages: schema, writer, reader, check and merge."""

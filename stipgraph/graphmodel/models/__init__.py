@@ -1,0 +1,1 @@
+"""The networks and fitted estimators of stage two; `graphmodel.registry` names them."""

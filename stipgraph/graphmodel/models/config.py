@@ -1,0 +1,139 @@
+"""The switches of the crossing networks (the paper's ablations and a few of ours) as one dataclass, and
+the check every model's config class gets: which fields a user may set."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from stipgraph.graphmodel.config import check_choice, config_from_dict, config_to_dict
+from stipgraph.protocols import AUX_NAMES
+
+GRAPH_TYPES = ("star", "fully_connected")
+FULLY_CONNECTED_EDGES = ("learned", "uniform")
+FEATURE_SETS = ("pedestrian_only", "with_context", "with_object_class")
+TEMPORAL_POOLS = ("mean", "last")
+FUTURE_HEADS = ("gru", "switching")
+ADJACENCY_NORMS = ("none", "row")
+
+
+def settable_fields(config_class: type) -> tuple[str, ...]:
+    """The fields of a model config class a user may set (`--set`, `architecture`): all but its DERIVED."""
+    derived = set(getattr(config_class, "DERIVED", ()))
+    return tuple(f.name for f in dataclasses.fields(config_class) if f.name not in derived)
+
+
+def architecture_config(config_class: type, name: str, architecture: dict[str, Any], facts: dict[str, Any],
+                        horizon_frames: int) -> Any:
+    """`config_class.for_run(...)`, after refusing settings the class does not have (ValueError naming them)."""
+    unknown = sorted(set(architecture) - set(settable_fields(config_class)))
+    if unknown:
+        settable = ", ".join(settable_fields(config_class)) or "none"
+        raise ValueError(f"model {name} has no setting {', '.join(unknown)} (its settings: {settable})")
+    return config_class.for_run(name, dict(architecture), facts, horizon_frames)
+
+
+@dataclass
+class ModelConfig:
+    """Everything a crossing network (`models.graph`, `models.sequence`) needs to rebuild itself from a checkpoint.
+
+    The switches are the paper's ablations (Table: graph design; Table: features), all of one
+    `GraphIntentModel`: `graph_layers` 0..3 (0: no convolution, the pedestrian and context rows
+    of X are read out as they are, so objects and edges take no part and are not built),
+    `shared_graph_weights`, `graph_type` (star, or
+    fully connected: every pair of real nodes joined; `fully_connected_edges` learned = the star's
+    edge function sigmoid(ReLU(P[x_i, s_ij]) . ReLU(Q x_j)) applied to every ordered pair of
+    non-pedestrian nodes and symmetrised, s_ij the spatial vector of node j's box against node
+    i's (the context node's box is the whole image); uniform = weight 1 on those pairs; the
+    pedestrian's edges stay the star's either way), `temporal` (False: per-frame MLPs instead of
+    every GRU, pooled over frames by `temporal_pool`, K future logits from one linear layer),
+    `pedestrian_gru` (False: the pedestrian node is its per-frame embedding), `context_gru`
+    (True: an extra GRU over the masked mean of the refined object nodes joins the aggregating
+    GRU's input), `features` (pedestrian_only: no context node, no objects; with_context: the
+    paper's; with_object_class: plus a learned embedding of each object's class id added to its
+    node). `model` is the registry name: graph, concat (in the same class), gru_boxes or cnn1d.
+
+    `future_head` "switching" (horizon-aware, not in the paper) reads the future as a two-state
+    process: with s = sigmoid(the observed head at the last observed frame), the probability of
+    crossing at future frame k is s * P(no stop by k) + (1 - s) * P(a start by k), each step's
+    start and stop hazards read from the prediction GRU's state; "gru" is the paper's head.
+    """
+
+    pedestrian_dim: int
+    context_dim: int
+    object_dim: int
+    spatial_dim: int = 8
+    model: str = "graph"
+    hidden_size: int = 64  # node states, embeddings and every GRU
+    edge_dim: int = 32  # the common space of P[v_a, s] and Q v_o
+    graph_layers: int = 2  # paper: 2 (ablation 0..3)
+    shared_graph_weights: bool = True  # paper: one W for all layers
+    adjacency_norm: str = "row"  # row: D^-1 A (rows sum to 1); none: the paper's A as written
+    graph_type: str = "star"  # star | fully_connected
+    fully_connected_edges: str = "learned"  # learned | uniform (graph_type fully_connected)
+    temporal: bool = True  # False: no GRU anywhere (paper ablation "no temporal")
+    temporal_pool: str = "last"  # mean | last: how temporal=False pools frames for the future
+    pedestrian_gru: bool = True  # False: paper ablation "no ped GRU"
+    context_gru: bool = False  # True: paper ablation "add ctxt GRU" (over aggregated object nodes)
+    features: str = "with_context"  # pedestrian_only | with_context | with_object_class
+    n_object_classes: int = 0  # class vocabulary of the cache (features with_object_class)
+    horizon_frames: int = 30  # K, future logits per window
+    aux_names: tuple[str, ...] = AUX_NAMES
+    dropout: float = 0.1
+    cnn_layers: int = 3  # cnn1d: dilated convolutions (dilation 1, 2, 4, ...)
+    cnn_kernel: int = 3  # cnn1d: kernel size in frames
+    future_head: str = "gru"  # gru: one logit per prediction-GRU step; switching: see below
+    box_motion: bool = False  # True: derived box motion (model.box_motion) joins the pedestrian input
+    node_dropout: float = 0.0  # training only: each object node of a window is dropped with this probability
+    input_noise: float = 0.0  # training only: std of Gaussian noise on the standardised inputs
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.graph_layers <= 8:
+            raise ValueError(f"graph_layers must be in 0..8, not {self.graph_layers}")
+        check_choice("graph_type", self.graph_type, GRAPH_TYPES)
+        check_choice("fully_connected_edges", self.fully_connected_edges, FULLY_CONNECTED_EDGES)
+        check_choice("features", self.features, FEATURE_SETS)
+        check_choice("temporal_pool", self.temporal_pool, TEMPORAL_POOLS)
+        check_choice("adjacency_norm", self.adjacency_norm, ADJACENCY_NORMS)
+        if self.features == "with_object_class" and self.n_object_classes < 1:
+            raise ValueError("features with_object_class needs n_object_classes >= 1 (the cache's class list)")
+        if self.model == "concat" and self.features == "pedestrian_only":
+            raise ValueError("model concat concatenates context and objects; features pedestrian_only leaves none")
+        if self.context_gru and (self.model != "graph" or not self.temporal or self.features == "pedestrian_only"):
+            raise ValueError("context_gru needs model graph, temporal and object nodes (features not pedestrian_only)")
+        check_choice("future_head", self.future_head, FUTURE_HEADS)
+        if self.future_head == "switching" and (self.model not in ("graph", "concat") or not self.temporal):
+            raise ValueError("future_head switching needs model graph or concat with temporal on")
+        if not 0.0 <= self.node_dropout < 1.0 or self.input_noise < 0 or not 0.0 <= self.dropout < 1.0:
+            raise ValueError("node_dropout and dropout must be in [0, 1), input_noise >= 0")
+        if self.cnn_layers < 1 or self.cnn_kernel < 1:
+            raise ValueError("cnn_layers and cnn_kernel must be positive")
+
+    DERIVED = ("pedestrian_dim", "context_dim", "object_dim", "spatial_dim", "model", "n_object_classes",
+               "horizon_frames", "aux_names")
+    """Fields the run fills in (the cache's dims, the registry name, the horizon); the rest are settable."""
+
+    @classmethod
+    def for_run(cls, name: str, architecture: dict[str, Any], facts: dict[str, Any], horizon_frames: int) -> ModelConfig:
+        """The network of registry entry `name` with `architecture` switches on data of `facts`
+        (the cache's pedestrian/context/object dims and the class count)."""
+        features = architecture.get("features", cls.features)
+        return cls(
+            pedestrian_dim=int(facts["pedestrian_dim"]),
+            context_dim=int(facts["context_dim"]),
+            object_dim=int(facts["object_dim"]),
+            model=name,
+            horizon_frames=int(horizon_frames),
+            n_object_classes=int(facts.get("n_object_classes", 0)) if features == "with_object_class" else 0,
+            **architecture,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        return config_from_dict(cls, data)
+
+

@@ -1,0 +1,235 @@
+"""The pedestrian-centric spatiotemporal graph model (the paper's concat baseline in the same class):
+window input tensors -> crossing logits.
+
+Node order in every per-frame graph: 0 the pedestrian, 1 the context node, 2.. the N (padded)
+objects. See DESIGN.md "The model" and Liu et al. section III. One deviation is a default that
+config can undo: the adjacency is row-normalised (`adjacency_norm="row"`); the paper's
+unnormalised A is `adjacency_norm="none"`. Every ablation of the paper is a `ModelConfig` switch
+of the one `GraphIntentModel`. Every crossing network (`models.sequence` too) shares one forward
+contract: the INPUT_KEYS tensors of a batch in, a dict with `future_logits` (B, K),
+`observed_logits` (B, T) and `aux_logits` (B, T, n_aux) out (CONTRACT_KEYS).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from stipgraph.graphmodel.models.config import ModelConfig
+from stipgraph.graphmodel.models.layers import (
+    BOX_MOTION_LAGS,
+    SWITCH_BIAS,
+    StandardisedModel,
+    box_motion,
+    boxes_from_spatial,
+    build_adjacency,
+    build_full_adjacency,
+    check_horizon,
+    masked_pool,
+    normalise_adjacency,
+    pairwise_spatial,
+    switching_logits,
+)
+
+OUTPUT_KEYS = ("future_logits", "observed_logits", "aux_logits", "edge_weights")
+"""What the graph model returns; `edge_weights` (B, T, N+1) only when it has a graph with objects."""
+CONTRACT_KEYS = ("future_logits", "observed_logits", "aux_logits")
+"""What every crossing network returns (`models.graph`, `models.sequence`)."""
+UNION_EXTRA = 17
+"""Concat's union node beyond the 2H pooled object states: masked mean and max of the 8-d
+spatial vectors, and the fraction of object slots filled."""
+
+
+class GraphIntentModel(StandardisedModel):
+    """Embeddings -> pedestrian/context GRUs -> graph convolution -> aggregating GRU -> prediction GRU.
+
+    `config.model == "concat"` is the paper's concat baseline in the same class: no graph; the
+    context node's input adds an embedding of the union of all objects (masked mean and max of
+    the object embeddings and spatial vectors), then the same GRUs. Its parameters carry the
+    graph model's names, so `initialise_from` can start a graph model from a concat run.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__(config)
+        hidden, edge = config.hidden_size, config.edge_dim
+        self.has_graph = config.model == "graph"
+        self.uses_context = config.features != "pedestrian_only"  # a context node
+        self.has_edges = self.has_graph and self.uses_context and config.graph_layers > 0
+        self.uses_objects = self.uses_context and (self.has_edges or config.model == "concat" or config.context_gru)
+        motion = 4 + 4 * len(BOX_MOTION_LAGS) if config.box_motion else 0
+        self.embed_pedestrian = nn.Sequential(nn.Linear(config.pedestrian_dim + motion, hidden), nn.ReLU())
+        if self.uses_context:
+            self.embed_context = nn.Sequential(nn.Linear(config.context_dim, hidden), nn.ReLU())
+        if self.uses_objects:
+            self.embed_object = nn.Sequential(nn.Linear(config.object_dim, hidden), nn.ReLU())
+        if config.temporal and config.pedestrian_gru:
+            self.pedestrian_gru = nn.GRU(hidden, hidden, batch_first=True)
+        if self.uses_context and config.temporal:
+            self.context_gru = nn.GRU(hidden, hidden, batch_first=True)
+        if self.has_edges:
+            self.edge_pedestrian = nn.Linear(hidden + config.spatial_dim, edge)  # P
+            self.edge_object = nn.Linear(hidden, edge)  # Q, objects
+            self.edge_context = nn.Linear(hidden, edge)  # Q, the context node
+        layers = config.graph_layers if self.has_graph else 0
+        n_weights = (1 if config.shared_graph_weights else layers) if layers else 0
+        self.graph_weights = nn.ParameterList([nn.Parameter(torch.empty(hidden, hidden)) for _ in range(n_weights)])
+        for weight in self.graph_weights:
+            nn.init.xavier_uniform_(weight)
+        self.dropout = nn.Dropout(config.dropout)
+        width = hidden * (1 + int(self.uses_context) + int(config.context_gru))
+        if config.temporal:
+            self.aggregate_gru = nn.GRU(width, hidden, batch_first=True)
+        else:
+            self.aggregate_mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU())
+        self.observed_head = nn.Linear(hidden, 1)
+        self.aux_head = nn.Linear(hidden, len(config.aux_names))
+        if config.temporal:
+            self.prediction_gru = nn.GRU(hidden, hidden, batch_first=True)
+            self.future_head = nn.Linear(hidden, 2 if config.future_head == "switching" else 1)
+            if config.future_head == "switching":
+                nn.init.constant_(self.future_head.bias, SWITCH_BIAS)
+        else:
+            self.future_direct_head = nn.Linear(hidden, config.horizon_frames)
+        if self.uses_objects and config.features == "with_object_class":
+            self.embed_class = nn.Embedding(config.n_object_classes, hidden)
+        if config.model == "concat":
+            self.embed_union = nn.Sequential(nn.Linear(2 * hidden + UNION_EXTRA, hidden), nn.ReLU())
+        if config.context_gru:
+            self.extra_context_gru = nn.GRU(hidden, hidden, batch_first=True)
+
+    def _noisy(self, values: torch.Tensor) -> torch.Tensor:
+        """Standardised inputs plus N(0, input_noise^2) while training (a regulariser); unchanged in eval."""
+        if not self.training or self.config.input_noise <= 0:
+            return values
+        return values + self.config.input_noise * torch.randn_like(values)
+
+    def _graph_weight(self, layer: int) -> torch.Tensor:
+        return self.graph_weights[0 if self.config.shared_graph_weights else layer]
+
+    def _edge_function(self, keys: torch.Tensor, spatial: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """sigmoid(ReLU(P[key, s]) . ReLU(values)): keys (..., H), spatial (..., 8), values (..., E) -> (...)."""
+        return torch.sigmoid((F.relu(self.edge_pedestrian(torch.cat([keys, spatial], dim=-1))) * values).sum(-1))
+
+    def _pair_weights(self, context_state: torch.Tensor, object_state: torch.Tensor, raw_spatial: torch.Tensor,
+                      raw_context_spatial: torch.Tensor) -> torch.Tensor:
+        """Weights (B, T, N+1, N+1) of every pair of non-pedestrian nodes for the fully connected graph."""
+        others = torch.cat([context_state.unsqueeze(2), object_state], dim=2)  # (B, T, N+1, H)
+        if self.config.fully_connected_edges == "uniform":
+            return others.new_ones(*others.shape[:3], others.shape[2])
+        pair_spatial = pairwise_spatial(boxes_from_spatial(raw_spatial, raw_context_spatial))  # (B, T, N+1, N+1, 8)
+        pair_spatial = self._standardise("spatial", pair_spatial)
+        values = torch.cat([F.relu(self.edge_context(context_state)).unsqueeze(2),
+                            F.relu(self.edge_object(object_state))], dim=2)  # (B, T, N+1, E)
+        n_nodes = others.shape[2]
+        keys = others.unsqueeze(3).expand(-1, -1, -1, n_nodes, -1)  # (B, T, N+1, N+1, H): row i
+        weights = self._edge_function(keys, pair_spatial, values.unsqueeze(2))  # (B, T, N+1, N+1)
+        return (weights + weights.transpose(-1, -2)) / 2
+
+    def _temporal(self, name: str, values: torch.Tensor) -> torch.Tensor:
+        module = getattr(self, name, None)
+        return values if module is None else module(values)[0]
+
+    def forward(
+        self,
+        pedestrian: torch.Tensor,
+        context: torch.Tensor,
+        objects: torch.Tensor,
+        spatial: torch.Tensor,
+        object_mask: torch.Tensor,
+        context_spatial: torch.Tensor,
+        object_class: torch.Tensor | None = None,
+        horizon_frames: int | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Observed-frame features (raw, standardised here) -> logits; see OUTPUT_KEYS.
+
+        pedestrian (B, T, Dp), context (B, T, Dc), objects (B, T, N, Do), spatial (B, T, N, 8),
+        object_mask (B, T, N) bool, context_spatial (B, T, 8), object_class (B, T, N) int
+        (needed by features with_object_class only). `horizon_frames` (<= the configured K)
+        produces fewer future steps (a prefix).
+        """
+        config = self.config
+        horizon = check_horizon(config, horizon_frames)
+        pedestrian = self._noisy(self._standardise("pedestrian", pedestrian))  # (B, T, Dp)
+        if config.box_motion:
+            pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
+        pedestrian_state = self._temporal("pedestrian_gru", self.embed_pedestrian(pedestrian))  # (B, T, H)
+        out: dict[str, torch.Tensor] = {}
+        nodes = [pedestrian_state.unsqueeze(2)]  # node rows of X: (B, T, 1, H) each, objects (B, T, N, H)
+        adjacency = None
+        if self.uses_context:
+            context_input = self.embed_context(self._noisy(self._standardise("context", context)))  # (B, T, H)
+        if self.uses_objects:
+            mask = object_mask.bool()
+            if self.training and config.node_dropout > 0:  # drop whole object nodes of whole windows
+                keep = torch.rand(mask.shape[0], 1, mask.shape[2], device=mask.device) >= config.node_dropout
+                mask = mask & keep  # (B, T, N)
+            mask_f = mask.unsqueeze(-1).to(objects.dtype)  # (B, T, N, 1)
+            std_spatial = self._standardise("spatial", spatial) * mask_f  # (B, T, N, 8)
+            object_state = self.embed_object(self._noisy(self._standardise("objects", objects)))  # (B, T, N, H)
+            if config.features == "with_object_class":
+                if object_class is None:
+                    raise ValueError("features with_object_class needs the object_class input")
+                object_state = object_state + self.embed_class(object_class.long().clamp(0, config.n_object_classes - 1))
+            object_state = object_state * mask_f
+            if config.model == "concat":
+                mean_state, max_state = masked_pool(object_state, mask_f)  # (B, T, H) each
+                mean_spatial, max_spatial = masked_pool(std_spatial, mask_f)  # (B, T, 8) each
+                union = torch.cat([mean_state, max_state, mean_spatial, max_spatial, mask_f.mean(2)], dim=-1)
+                context_input = context_input + self.embed_union(union)  # (B, T, H)
+        if self.uses_context:
+            context_state = self._temporal("context_gru", context_input)  # (B, T, H)
+            nodes.append(context_state.unsqueeze(2))
+        if self.uses_objects:
+            nodes.append(object_state)
+        nodes = torch.cat(nodes, dim=2)  # (B, T, M, H), M = 1, 2 or N+2
+        if self.has_edges:
+            values = F.relu(self.edge_object(object_state))  # (B, T, N, E)
+            keys = pedestrian_state.unsqueeze(2).expand(-1, -1, objects.shape[2], -1)  # (B, T, N, H)
+            object_weights = self._edge_function(keys, std_spatial, values) * mask.to(objects.dtype)  # (B, T, N)
+            context_weight = self._edge_function(pedestrian_state, self._standardise(
+                "context_spatial", context_spatial), F.relu(self.edge_context(context_state)))  # (B, T)
+            edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (B, T, N+1)
+            out["edge_weights"] = edge_weights
+            if config.graph_type == "fully_connected":
+                pairs = self._pair_weights(context_state, object_state, spatial * mask_f, context_spatial)
+                adjacency = build_full_adjacency(edge_weights, pairs, mask)
+            else:
+                adjacency = build_adjacency(edge_weights, mask)
+            adjacency = normalise_adjacency(adjacency, config.adjacency_norm)  # (B, T, N+2, N+2)
+        if self.has_graph:
+            for layer in range(config.graph_layers):
+                nodes = nodes if adjacency is None else adjacency @ nodes  # a lone pedestrian: A = [1]
+                nodes = nodes @ self._graph_weight(layer)  # (B, T, M, H)
+                if layer < config.graph_layers - 1:
+                    nodes = F.relu(nodes)
+        parts = [nodes[:, :, 0]]
+        if self.uses_context:
+            parts.append(nodes[:, :, 1])
+        if config.context_gru:
+            refined_objects, _ = masked_pool(nodes[:, :, 2:], mask_f)  # (B, T, H)
+            parts.append(self.extra_context_gru(refined_objects)[0])
+        refined = self.dropout(torch.cat(parts, dim=-1))  # (B, T, width)
+
+        if config.temporal:
+            aggregated, last = self.aggregate_gru(refined)  # (B, T, H), (1, B, H)
+            seed = last.transpose(0, 1).expand(-1, horizon, -1)  # (B, K, H)
+            future, _ = self.prediction_gru(seed.contiguous(), last)  # (B, K, H)
+            if config.future_head == "switching":
+                now = self.observed_head(aggregated[:, -1])  # (B, 1): crossing at the last observed frame
+                hazards = self.future_head(self.dropout(future))  # (B, K, 2)
+                out["now_logits"], out["hazard_logits"] = now, hazards
+                future_logits = switching_logits(now, hazards)  # (B, K)
+            else:
+                future_logits = self.future_head(self.dropout(future)).squeeze(-1)  # (B, K)
+        else:
+            aggregated = self.aggregate_mlp(refined)  # (B, T, H)
+            pooled = aggregated.mean(1) if config.temporal_pool == "mean" else aggregated[:, -1]  # (B, H)
+            future_logits = self.future_direct_head(self.dropout(pooled))[:, :horizon]  # (B, K)
+        result = {
+            "future_logits": future_logits,
+            "observed_logits": self.observed_head(aggregated).squeeze(-1),  # (B, T)
+            "aux_logits": self.aux_head(aggregated),  # (B, T, n_aux)
+        }
+        result.update(out)
+        return result

@@ -1,0 +1,98 @@
+"""Flat option values (the command line's, `--set NAME=VALUE` items, keyword arguments) -> the training
+config of the model's task, each name routed to a training field or to the model's own `architecture`,
+and refused with one line when the model has no such setting."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, Sequence
+
+from stipgraph.errors import InputError
+from stipgraph.graphmodel import registry
+from stipgraph.graphmodel.config import TrainConfig
+from stipgraph.graphmodel.models.config import settable_fields
+from stipgraph.graphmodel.tasks.location_windows import parse_trapezoid
+
+NOT_SETTABLE = frozenset({"cache", "out", "resume", "progress", "model", "architecture"})
+"""Training fields `--set` may not change (they have options of their own or are not settings)."""
+
+
+def _fields(spec: registry.ModelSpec) -> tuple[dict[str, dataclasses.Field], dict[str, dataclasses.Field]]:
+    """(training fields of the model's task config, the model's settable architecture fields), by name."""
+    training = {f.name: f for f in dataclasses.fields(spec.task.config_class)}
+    settable = set(settable_fields(spec.config))
+    architecture = {f.name: f for f in dataclasses.fields(spec.config) if f.name in settable}
+    return training, architecture
+
+
+def _default(field: dataclasses.Field) -> Any:
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return None
+
+
+def parse_value(item: str, field: dataclasses.Field, text: str) -> Any:
+    """A `--set` VALUE parsed as its field's default type (booleans: true/false; dicts, tuples and
+    None-default fields: JSON, or the text itself)."""
+    default = _default(field)
+    try:
+        if isinstance(default, bool):
+            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError("expected true or false")
+            return text.lower() in ("true", "1", "yes")
+        if isinstance(default, (int, float, str)):
+            return type(default)(text)
+        if text[:1] in "{[0123456789-" or text in ("null", "true", "false"):
+            value = json.loads(text)
+            return tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+        return text
+    except ValueError as error:
+        raise InputError(f"--set {item!r}: {error}") from None
+
+
+def parse_overrides(items: Sequence[str], model: str, given: set[str]) -> dict[str, Any]:
+    """`--set NAME=VALUE` items -> option values, NAME a training setting or a setting of `model`."""
+    training, architecture = _fields(registry.get(model))
+    fields = {**{n: f for n, f in training.items() if n not in NOT_SETTABLE}, **architecture}
+    parsed: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in fields:
+            raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {sorted(fields)} "
+                             f"(the settings of --model {model})")
+        if name in given or name in parsed:
+            raise InputError(f"--set {item!r}: {name} is given twice")
+        parsed[name] = parse_value(item, fields[name], text)
+    return parsed
+
+
+def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = None, **options: Any) -> TrainConfig:
+    """The training config of `options["model"]` (default graph): training names become fields of its
+    task's config class, the model's settings go to `architecture`, and `overrides` (`--set` items)
+    to either; None values are left to the defaults. `flags` maps option names to the command-line
+    flag to name in errors."""
+    options = {key: value for key, value in options.items() if value is not None}
+    model = options.setdefault("model", "graph")
+    spec = registry.get(model)
+    training, architecture_fields = _fields(spec)
+    options.update(parse_overrides(overrides, model, set(options)))
+    if isinstance(options.get("trapezoid"), str):
+        try:
+            options["trapezoid"] = parse_trapezoid(options["trapezoid"])
+        except ValueError as error:
+            raise InputError(f"--trapezoid: {error}") from None
+    kwargs: dict[str, Any] = {}
+    architecture = dict(options.pop("architecture", None) or {})
+    for name, value in options.items():
+        if name in training:
+            kwargs[name] = value
+        elif name in architecture_fields:
+            architecture[name] = value
+        else:
+            flag = (flags or {}).get(name, f"--set {name}")
+            raise InputError(f"{flag} does not apply to --model {model}")
+    return spec.task.config_class(**kwargs, architecture=architecture)
