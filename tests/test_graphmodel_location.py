@@ -9,16 +9,17 @@ import numpy as np
 import pytest
 import torch
 from sklearn.metrics import roc_auc_score
+
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
 from stipgraph.graphmodel import evaluate, registry, rundir, train
 from stipgraph.graphmodel.config import EvalConfig, LocationTrainConfig
-from stipgraph.graphmodel.options import train_config
 from stipgraph.graphmodel.models.location import (
     LocationGraphModel,
     LocationModelConfig,
     star_adjacency,
 )
+from stipgraph.graphmodel.options import train_config
 from stipgraph.graphmodel.tasks.location import (
     NODE_GEOMETRY_FIELDS,
     LocationSampleSet,

@@ -13,7 +13,6 @@ from stipgraph.datasets.stip import MAX_IMAGE_SIDE, MAX_MASK_PIXELS, NAME, load_
 from stipgraph.errors import InputError
 
 
-
 def rle_encode(mask: np.ndarray) -> dict:
     """COCO uncompressed RLE `{'size': [h, w], 'counts': [...]}` of a 2-D mask (column-major runs)."""
     mask = np.asarray(mask).astype(bool)

@@ -39,9 +39,16 @@ from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.models import classical
 from stipgraph.graphmodel.models.config import architecture_config
 from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE
-from stipgraph.graphmodel.runlog import LOG_FILE, METRICS_FILE, TENSORBOARD_DIR, RunLog, TensorBoard, metric_columns
+from stipgraph.graphmodel.runlog import (
+    LOG_FILE,
+    METRICS_FILE,
+    TENSORBOARD_DIR,
+    RunLog,
+    TensorBoard,
+    metric_columns,
+    write_metrics,
+)
 from stipgraph.graphmodel.runlog import format_value as _fmt
-from stipgraph.graphmodel.runlog import write_metrics
 from stipgraph.io import write_json_atomic
 
 PLATEAU_FACTOR = 0.5
