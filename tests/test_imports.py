@@ -15,7 +15,7 @@ LAYERS = (
     ("stipgraph.datasets", "stipgraph.cache", "stipgraph.data", "stipgraph.data_manifest"),
     ("stipgraph.extract", "stipgraph.graphmodel"),
     ("stipgraph.sample_data", "stipgraph.demo", "stipgraph.online", "stipgraph.export", "stipgraph.render"),
-    ("stipgraph.cli", "stipgraph.__main__", "stipgraph"),
+    ("stipgraph.cli", "stipgraph.commands", "stipgraph.__main__", "stipgraph"),
 )
 """Lowest first; a module may import modules of its own layer or below, never above."""
 FORBIDDEN = {

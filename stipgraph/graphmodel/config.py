@@ -108,6 +108,7 @@ class TrainConfig:
     init: Path | None = None  # a trained run directory (or model.pt) to start from: `rundir.initialise_from`
     architecture: dict[str, Any] = field(default_factory=dict)  # the model's own switches
     train_splits: tuple[str, ...] = ("train",)  # fitted on; ("train", "val"): no val selection
+    videos: tuple[str, ...] | None = None  # only these videos of the splits (a cross-validation fold); None: all
     resume: bool = False  # continue RUN/last.pt
     resident_mb: float = RESIDENT_MB  # hold a split's tracks when they fit, else stream them
     device: str = "cpu"
@@ -146,9 +147,12 @@ class TrainConfig:
         if not splits or len(set(splits)) != len(splits) or not set(splits) <= set(LABELLED_SPLITS) \
                 or "train" not in splits:
             raise ValueError(f"train_splits must be train or train,val, not {','.join(map(str, splits))!r}")
+        videos = None if self.videos is None else tuple(sorted(set(map(str, self.videos))))
+        if videos is not None and not videos:
+            raise ValueError("videos, when given, must name at least one video")
         return dataclasses.replace(self, obs_frames=obs, cache=Path(self.cache), out=Path(self.out),
                                    init=None if self.init is None else Path(self.init),
-                                   architecture=dict(self.architecture), train_splits=splits)
+                                   architecture=dict(self.architecture), train_splits=splits, videos=videos)
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)

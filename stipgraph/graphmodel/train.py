@@ -98,12 +98,12 @@ class Data:
     run_facts: dict[str, Any]
 
 
-def load_data(spec: registry.ModelSpec, cfg: TrainConfig, videos: Any = None) -> Data:
-    """The train (and, when held out, val) sample sets of a run; `videos` restricts both to those videos."""
+def load_data(spec: registry.ModelSpec, cfg: TrainConfig) -> Data:
+    """The train (and, when held out, val) sample sets of a run; `cfg.videos` restricts both to those videos."""
     task = spec.task
     with open_cache(cfg.cache) as cache:
-        train_set = task.sample_set(cache, cfg.train_splits, cfg, videos)
-        val_set = task.sample_set(cache, "val", cfg, videos) if cfg.selects_on_val else None
+        train_set = task.sample_set(cache, cfg.train_splits, cfg, cfg.videos)
+        val_set = task.sample_set(cache, "val", cfg, cfg.videos) if cfg.selects_on_val else None
         return Data(train_set, val_set, cache.identity(), float(cache.fps), task.facts(cfg, train_set, cache),
                     task.run_facts(cfg, train_set, cache))
 
@@ -147,7 +147,7 @@ def _fit_classical(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
     if model_cfg.gate_stride is not None:  # denser train windows for the switching recogniser
         with open_cache(cfg.cache) as cache:
             gate_set = spec.task.sample_set(cache, cfg.train_splits,
-                                            dataclasses.replace(cfg, stride_frames=model_cfg.gate_stride))
+                                            dataclasses.replace(cfg, stride_frames=model_cfg.gate_stride), cfg.videos)
     if np.unique(data.train.future_targets()).size < 2:
         raise InputError(f"the train split has a single class; cannot fit {cfg.model}", path=cfg.cache)
     fitted = classical.fit(model_cfg, data.train, gate_set, cfg.seed, cfg.num_threads)
