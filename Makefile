@@ -8,7 +8,7 @@ OUT ?= out
 MODE ?= geometry
 PYTEST_ARGS ?=
 
-.PHONY: install test demo features clean
+.PHONY: install test demo features results clean
 
 $(BIN)/stipgraph: pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ demo: install
 features: install
 	@$(BIN)/stipgraph features --dataset $(DATASET) $(if $(ROOT),--root $(ROOT),--sample) --mode $(MODE) \
 		--out $(OUT)/$(DATASET)_$(MODE).h5
+
+# Cross-validation of every model under every protocol -> docs/results.md, docs/figures/, README table.
+# Resumable: rerun after an interruption.
+results: install
+	$(BIN)/python benchmarks/results.py --out $(OUT)/results --docs docs --readme README.md
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -22,7 +22,8 @@ def main(debug: bool) -> None:
 
 
 for command in (stage_one.features, stage_two.train, stage_two.evaluate, stage_two.ensemble, stage_one.pretrain,
-                stage_one.check_cache_command, stage_one.merge_cache_command, stage_one.synth, stage_two.demo):
+                stage_one.check_cache_command, stage_one.merge_cache_command, stage_one.synth, stage_two.demo,
+                stage_two.cv):
     main.add_command(command)
 
 

@@ -43,15 +43,20 @@ def guarded(command: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def format_metrics(result: dict[str, Any]) -> str:
-    """Human-readable lines for an eval result (the JSON file keeps every key)."""
+    """Human-readable lines for an eval (or cross-validation) result, each figure with its video-bootstrap
+    95% interval in brackets where the result has one (the JSON file keeps every key)."""
 
-    def line(values: dict[str, Any]) -> str:
+    def line(values: dict[str, Any], intervals: dict[str, Any] | None) -> str:
         parts = []
         for key in METRIC_ORDER:
             if key not in values:
                 continue
             value = values.get(key)
-            parts.append(f"{key} {value:.4f}" if isinstance(value, (int, float)) else f"{key} n/a")
+            text = f"{key} {value:.4f}" if isinstance(value, (int, float)) else f"{key} n/a"
+            bounds = (intervals or {}).get(key)
+            if isinstance(bounds, dict) and bounds.get("ci95"):
+                text += " [{:.4f}, {:.4f}]".format(*bounds["ci95"])
+            parts.append(text)
         return "  ".join(parts)
 
     head = (
@@ -59,10 +64,15 @@ def format_metrics(result: dict[str, Any]) -> str:
         f"  horizon {result.get('horizon')}  samples {result.get('samples')}"
     )
     if isinstance(result.get("temperature"), (int, float)):
-        head += f"  temperature {result['temperature']:.3f} (fitted on val)"
-    lines = [head, line(result)]
-    onset = result.get("onset")
-    if isinstance(onset, dict) and onset.get("samples"):
-        lines.append(f"onset ({onset['samples']} windows not crossing at the last observed frame)")
-        lines.append(line(onset))
+        fitted = (result.get("calibration") or {}).get("fitted_on") or result.get("fitted_on", "val")
+        head += f"  temperature {result['temperature']:.3f} (fitted on {fitted})"
+    intervals = result.get("ci95") or {}
+    lines = [head, line(result, intervals)]
+    for name, what in (("onset", "not crossing"), ("crossing", "crossing")):
+        block = result.get(name)
+        if isinstance(block, dict) and block.get("samples"):
+            lines.append(f"{name} ({block['samples']} windows {what} at the last observed frame)")
+            lines.append(line(block, intervals.get(name)))
+    if intervals:
+        lines.append("[brackets: 95% interval of a bootstrap over videos]")
     return "\n".join(lines)

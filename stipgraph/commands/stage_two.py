@@ -11,10 +11,10 @@ from stipgraph.commands.common import format_metrics, guarded
 from stipgraph.graphmodel.registry import help_text
 
 
-def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
+def _settings_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The model and training settings `train` and `cv` share."""
     options = [
         click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
-        click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
         click.option("--model", default="graph", show_default=True, help=help_text() + "."),
         click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default=None,
                      help="Crossing models: the paper's windows or the PedestrianActionBenchmark's [default: paper]."),
@@ -36,8 +36,6 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
                           "none: constant [default: cosine]."),
         click.option("--init", type=click.Path(path_type=Path), default=None,
                      help="Initialise from a trained run (the paper's recipe: a concat run, then the graph)."),
-        click.option("--resume", is_flag=True, default=None,
-                     help="Continue RUN/last.pt of an interrupted run (same options); starts afresh if none."),
         click.option("--graph-layers", type=click.IntRange(0, 8), default=None,
                      help="Graph-convolution layers (0: none) [default: 2]."),
         click.option("--adjacency-norm", type=click.Choice(["row", "none"]), default=None,
@@ -61,6 +59,24 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
     return command
 
 
+def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """`train`'s options: the shared settings, the run folder, resume, the splits fitted on."""
+    options = [
+        click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
+        click.option("--resume", is_flag=True, default=None,
+                     help="Continue RUN/last.pt of an interrupted run (same options); starts afresh if none."),
+        click.option("--train-splits", type=click.Choice(["train", "train,val"]), default=None,
+                     help="Fit on train and select the epoch on val, or fit on train and val with nothing to select "
+                          "on (every epoch runs, the last is kept) [default: train]."),
+        click.option("--from-cv", type=click.Path(path_type=Path), default=None, metavar="CV.json",
+                     help="Train the final model of a cross-validation on train and val: every setting and the "
+                          "temperature come from this `stipgraph cv --json` file (give only --cache, --out, --seed)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return _settings_options(command)
+
+
 TRAIN_FLAGS = {"protocol": "--protocol", "subset": "--subset", "obs_frames": "--obs", "horizon_frames": "--horizon",
                "stride_frames": "--stride", "graph_layers": "--graph-layers", "adjacency_norm": "--adjacency-norm",
                "features": "--features", "trapezoid": "--trapezoid", "batch_size": "--batch-size",
@@ -72,17 +88,64 @@ TRAIN_FLAGS = {"protocol": "--protocol", "subset": "--subset", "obs_frames": "--
 @click.command()
 @_train_options
 @guarded
-def train(overrides: tuple[str, ...], **options: Any) -> None:
+def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> None:
     """Stage two: train on the train split of a cache, select the epoch on val.
 
+    `--train-splits train,val` (or `--from-cv CV.json`) fits on every labelled video instead.
     `--model location` trains the location-centric variant: will any pedestrian be crossing
     inside the trapezoid the car covers within the horizon.
     """
     from stipgraph.graphmodel import train as training
+    from stipgraph.graphmodel.options import train_config, train_config_from_cv
+
+    if options.get("train_splits"):
+        options["train_splits"] = tuple(options["train_splits"].split(","))
+    if from_cv is not None:
+        context = click.get_current_context()
+        given = sorted(name for name in context.params if name not in ("cache", "out", "seed", "from_cv", "resume")
+                       and context.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE)
+        config = train_config_from_cv(from_cv, given, cache=options["cache"], out=options["out"],
+                                      seed=options["seed"], resume=options.get("resume"))
+    else:
+        config = train_config(overrides, TRAIN_FLAGS, **options)
+    result = training.run(config)
+    click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
+
+
+@click.command()
+@_settings_options
+@click.option("--json", "json_out", type=click.Path(path_type=Path), required=True, help="Write the results here.")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Folder of the fold runs [default: beside --json, CV.folds/].")
+@click.option("--folds", type=click.IntRange(2), default=5, show_default=True)
+@click.option("--repeats", type=click.IntRange(1), default=1, show_default=True,
+              help="Cross-validations with other fold seeds, pooled.")
+@click.option("--fold-seed", type=int, default=0, show_default=True, help="Seed of the first repeat's folds.")
+@click.option("--bootstrap", type=click.IntRange(0), default=1000, show_default=True,
+              help="Draws of the video bootstrap behind each interval.")
+@click.option("--no-progress", is_flag=True, help="Hide the per-fold progress bar.")
+@guarded
+def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int, repeats: int, fold_seed: int,
+       bootstrap: int, no_progress: bool, **options: Any) -> None:
+    """Grouped k-fold cross-validation over every labelled video (train and val; never test).
+
+    Folds are disjoint by video and stratified by label; each fold's model trains on the other
+    folds with the given settings, a fixed number of epochs and nothing selected on the held-out
+    fold. Prints and writes the pooled out-of-fold metrics with video-bootstrap 95% intervals,
+    the onset and already-crossing windows apart. Run again to resume after an interruption.
+    """
+    from stipgraph.graphmodel.cv import CVConfig, run_cv
     from stipgraph.graphmodel.options import train_config
 
-    result = training.run(train_config(overrides, TRAIN_FLAGS, **options))
-    click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
+    config = CVConfig(train=train_config(overrides, TRAIN_FLAGS, out=out or Path(json_out).with_suffix(".folds"),
+                                         **options), json_out=json_out, out=out, folds=folds, repeats=repeats,
+                      fold_seed=fold_seed, bootstrap=bootstrap, progress=not no_progress)
+    result = run_cv(config)
+    summary = {**result["value"], "ci95": result["metrics"], "split": f"cv ({result['videos']} videos)",
+               "protocol": result["train"].get("protocol", result["task"]), "horizon": result["train"]["horizon_frames"],
+               "temperature": result["calibration"]["temperature"], "fitted_on": "cv"}
+    click.echo(format_metrics(summary))
+    click.echo(f"cross-validation written to {json_out}")
 
 
 @click.command("eval")

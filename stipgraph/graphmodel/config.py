@@ -22,7 +22,7 @@ SWITCHING_LOSSES = ("mixed", "teacher")
 DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16, "location": 30}
 """Observed frames T when none is given, per protocol (the location task has its own protocol)."""
 
-_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out", "init", "reliability_out"}
+_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out", "init", "reliability_out", "from_cv"}
 
 C = TypeVar("C")
 
@@ -109,6 +109,7 @@ class TrainConfig:
     architecture: dict[str, Any] = field(default_factory=dict)  # the model's own switches
     train_splits: tuple[str, ...] = ("train",)  # fitted on; ("train", "val"): no val selection
     videos: tuple[str, ...] | None = None  # only these videos of the splits (a cross-validation fold); None: all
+    from_cv: Path | None = None  # a `stipgraph cv` JSON: its temperature calibrates a run trained on train and val
     resume: bool = False  # continue RUN/last.pt
     resident_mb: float = RESIDENT_MB  # hold a split's tracks when they fit, else stream them
     device: str = "cpu"
@@ -152,6 +153,7 @@ class TrainConfig:
             raise ValueError("videos, when given, must name at least one video")
         return dataclasses.replace(self, obs_frames=obs, cache=Path(self.cache), out=Path(self.out),
                                    init=None if self.init is None else Path(self.init),
+                                   from_cv=None if self.from_cv is None else Path(self.from_cv),
                                    architecture=dict(self.architecture), train_splits=splits, videos=videos)
 
     def to_dict(self) -> dict[str, Any]:
@@ -221,6 +223,7 @@ class EvalConfig:
     json_out: Path | None = None
     reliability_out: Path | None = None  # reliability diagram PNG, before/after calibration
     resident_mb: float = RESIDENT_MB  # see TrainConfig
+    bootstrap: int = 1000  # draws of the video-bootstrap 95% intervals (0: none)
     batch_size: int = 256
     device: str = "cpu"
     num_threads: int = 2

@@ -19,6 +19,7 @@ import torch
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
 from stipgraph.graphmodel import rundir
+from stipgraph.graphmodel.bootstrap import metric_intervals
 from stipgraph.graphmodel.calibrate import (
     CALIBRATION_FILE,
     RELIABILITY_BINS,
@@ -110,6 +111,9 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
     result.update(task.metrics(settings, samples, outputs))
     add_calibration(result, task, settings, samples, outputs,
                     None if calibration is None else calibration["temperature"])
+    if cfg.bootstrap:
+        labels, prob, videos, onset = task.interval_arrays(settings, samples, outputs)
+        result["ci95"] = metric_intervals(labels, prob, videos, onset, draws=cfg.bootstrap)
     result.update(task.result_tail(settings, samples, outputs))
     result.update({
         "fps": fps,

@@ -128,7 +128,7 @@ def paper_metrics(future_true, future_prob, onset) -> dict:
     accuracy_mean averages over all W*K window-frames (= the mean of accuracy_per_frame);
     accuracy_last is frame K; auc, f1, precision, recall, ece pool all window-frames;
     samples counts windows. ``onset`` repeats these on windows not crossing at the last
-    observed frame.
+    observed frame, ``crossing`` on the windows crossing then (already crossing).
     """
     y = np.asarray(future_true).astype(np.int64)
     p = np.asarray(future_prob, dtype=np.float64)
@@ -137,6 +137,7 @@ def paper_metrics(future_true, future_prob, onset) -> dict:
         raise ValueError(f"expected (W, K), (W, K), (W,); got {y.shape}, {p.shape}, {flags.shape}")
     result = _paper_block(y, p)
     result["onset"] = _paper_block(y[flags], p[flags])
+    result["crossing"] = _paper_block(y[~flags], p[~flags])
     return result
 
 
@@ -144,7 +145,8 @@ def benchmark_metrics(labels, prob, onset=None) -> dict:
     """Benchmark protocol: one (W,) label and probability per window.
 
     accuracy_mean and accuracy_last both hold the accuracy. With `onset` flags (W,) an
-    ``onset`` block repeats the metrics on windows not crossing at the last observed frame.
+    ``onset`` block repeats the metrics on windows not crossing at the last observed frame and a
+    ``crossing`` block on the others.
     """
     y, p = _flat(labels, prob)
     flat = binary_metrics(y, p)
@@ -159,4 +161,5 @@ def benchmark_metrics(labels, prob, onset=None) -> dict:
         if flags.shape != y.shape:
             raise ValueError(f"onset must be (W,) like labels; got {flags.shape} vs {y.shape}")
         result["onset"] = benchmark_metrics(y[flags], p[flags])
+        result["crossing"] = benchmark_metrics(y[~flags], p[~flags])
     return result

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 from typing import Any, Sequence
 
 from stipgraph.errors import InputError
@@ -96,3 +97,31 @@ def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = N
             flag = (flags or {}).get(name, f"--set {name}")
             raise InputError(f"{flag} does not apply to --model {model}")
     return spec.task.config_class(**kwargs, architecture=architecture)
+
+
+def read_cv(path: Path) -> dict[str, Any]:
+    """A `stipgraph cv --json` result, checked to hold what a final run needs."""
+    path = Path(path)
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise InputError(f"not a readable cross-validation result ({error})", path) from None
+    if not isinstance(result, dict) or not {"train", "model", "calibration", "cache"} <= set(result):
+        raise InputError("not a cross-validation result of `stipgraph cv` (no train, calibration or cache)", path)
+    return result
+
+
+def train_config_from_cv(path: Path, given: Sequence[str] = (), **runtime: Any) -> TrainConfig:
+    """The final run of a cross-validation: the cv's model and settings, fitted on train and val, its
+    temperature kept (`from_cv`); only `runtime` (cache, out, seed, resume) may be given beside it."""
+    if given:
+        flags = ", ".join("--set" if name == "overrides" else "--" + name.replace("_", "-") for name in given)
+        raise InputError(f"--from-cv takes every setting from {path}; drop {flags} (or cross-validate with them)")
+    result = read_cv(path)
+    spec = registry.get(result["model"])
+    settings = {**result["train"], **{k: v for k, v in runtime.items() if v is not None}}
+    settings.update(train_splits=("train", "val"), from_cv=str(path))
+    try:
+        return spec.task.config_class.from_dict(settings)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"its training settings do not fit this version of stipgraph ({error})", path) from None

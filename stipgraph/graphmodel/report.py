@@ -147,6 +147,51 @@ def training_curves(metrics_csv: Path, out: Path, title: str | None = None) -> P
     return _save(figure, out)
 
 
+def cv_horizon_curves(results: Sequence[dict[str, Any]], labels: Sequence[str], out: Path,
+                      title: str | None = None, fps: float = 30.0) -> Path:
+    """Out-of-fold accuracy at each future frame 1..K of cross-validation results (`stipgraph cv --json`,
+    paper protocol), with the 95% band of the video bootstrap; the onset windows dashed."""
+    figure, (axis,) = _figure(8.0, 4.2)
+    for index, (result, label) in enumerate(zip(results, labels)):
+        colour = f"C{index % 10}"
+        for block, bands, style, suffix in ((result["value"], result["metrics"], "-", ""),
+                                            (result["value"].get("onset") or {}, result["metrics"].get("onset") or {},
+                                             "--", ", onset")):
+            accuracy, intervals = block.get("accuracy_per_frame"), bands.get("accuracy_per_frame")
+            if not accuracy or any(v is None for v in accuracy):
+                continue
+            steps = [(k + 1) / fps for k in range(len(accuracy))]
+            axis.plot(steps, accuracy, style, color=colour, label=label + suffix)
+            if intervals and all(intervals):
+                axis.fill_between(steps, [i["ci95"][0] for i in intervals], [i["ci95"][1] for i in intervals],
+                                  color=colour, alpha=0.12 if suffix else 0.2, linewidth=0)
+    axis.set_xlabel("time into the future (seconds)")
+    axis.set_ylabel("accuracy (out of fold)")
+    axis.set_ylim(0.0, 1.02)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize="small", loc="lower left")
+    axis.set_title(title or "accuracy per future frame, 95% bands of a bootstrap over videos")
+    return _save(figure, out)
+
+
+def fold_loss_curves(metrics_csvs: Sequence[Path], labels: Sequence[str], out: Path, title: str | None = None) -> Path:
+    """Training loss per epoch of several runs (the folds of a cross-validation), one line each."""
+    figure, (axis,) = _figure(6.5, 3.8)
+    from matplotlib.ticker import MaxNLocator
+
+    for index, (path, label) in enumerate(zip(metrics_csvs, labels)):
+        rows = read_metrics_csv(path)
+        axis.plot([row["epoch"] for row in rows], [row["train_loss"] for row in rows], marker=".",
+                  color=f"C{index % 10}", label=label)
+    axis.xaxis.set_major_locator(MaxNLocator(integer=True))
+    axis.set_xlabel("epoch")
+    axis.set_ylabel("training loss")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize="small")
+    axis.set_title(title or "training loss per fold")
+    return _save(figure, out)
+
+
 def reliability_diagram(result: dict[str, Any], out: Path, title: str | None = None) -> Path:
     """Reliability diagram of an eval result's `reliability` bins, before and after temperature scaling."""
     reliability = result.get("reliability")

@@ -38,6 +38,7 @@ from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, run_calibration
 from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.models import classical
 from stipgraph.graphmodel.models.config import architecture_config
+from stipgraph.graphmodel.options import read_cv
 from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE
 from stipgraph.graphmodel.runlog import (
     LOG_FILE,
@@ -49,7 +50,7 @@ from stipgraph.graphmodel.runlog import (
     write_metrics,
 )
 from stipgraph.graphmodel.runlog import format_value as _fmt
-from stipgraph.io import write_json_atomic
+from stipgraph.io import sha256_file, write_json_atomic
 
 PLATEAU_FACTOR = 0.5
 PLATEAU_PATIENCE = 2
@@ -159,11 +160,13 @@ def _fit_classical(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
     write_json_atomic(out / CONFIG_FILE, run_config)
     estimator_path = rundir.save_estimator(out / ESTIMATOR_FILE, run_config, fitted)
     val: dict[str, Any] = {}
+    if data.val is None and cfg.from_cv is not None:
+        _calibration_from_cv(cfg, data, estimator_path, 1)
     if data.val is not None:
         predict = rundir.estimator_predictor(fitted)
         outputs = predict(data.val, cfg.horizon_frames)
         val = spec.task.metrics(cfg, data.val, outputs)
-        calibration = run_calibration(spec.task, cfg, data.val, outputs, rundir.sha256_file(estimator_path),
+        calibration = run_calibration(spec.task, cfg, data.val, outputs, sha256_file(estimator_path),
                                       estimator_path.name)
         calibration["epoch"] = 1
         write_json_atomic(out / CALIBRATION_FILE, calibration)
@@ -232,12 +235,25 @@ def _initialise(model: torch.nn.Module, source: Path, log: RunLog) -> None:
     log(f"initialised {len(names)} tensors from {source}")
 
 
+def _calibration_from_cv(cfg: TrainConfig, data: Data, weights: Path, epoch: int | None) -> dict[str, Any]:
+    """calibration.json of a run trained on train and val: the temperature its cross-validation fitted
+    on out-of-fold predictions, tied to this run's weights."""
+    result = read_cv(cfg.from_cv)
+    if result["cache"] != data.identity:
+        raise InputError("this cross-validation ran on another cache (dataset, mode, encoder or config hash differ)",
+                         path=cfg.from_cv)
+    record = dict(result["calibration"], fingerprint=sha256_file(weights), fingerprint_file=weights.name,
+                  cv=str(cfg.from_cv), epoch=epoch)
+    write_json_atomic(weights.parent / CALIBRATION_FILE, record)
+    return record
+
+
 def _calibrate(spec: registry.ModelSpec, model: torch.nn.Module, cfg: TrainConfig, val_set: Any,
                out: Path) -> dict[str, Any]:
     state = torch.load(out / CHECKPOINT_FILE, map_location="cpu", weights_only=True)
     model.load_state_dict(state["state_dict"])
     outputs = rundir.network_predictor(spec, model, cfg.batch_size)(val_set, cfg.horizon_frames)
-    record = run_calibration(spec.task, cfg, val_set, outputs, rundir.sha256_file(out / CHECKPOINT_FILE),
+    record = run_calibration(spec.task, cfg, val_set, outputs, sha256_file(out / CHECKPOINT_FILE),
                              CHECKPOINT_FILE)
     record["epoch"] = int(state["epoch"])
     write_json_atomic(out / CALIBRATION_FILE, record)
@@ -372,6 +388,11 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
         temperature = calibration["temperature"]
         log(f"done: kept epoch {best['epoch']}; temperature {calibration['temperature']:.4f} fitted on val "
             f"(ECE {_fmt(calibration['ece_before'])} -> {_fmt(calibration['ece_after'])})")
+    elif cfg.from_cv is not None:
+        calibration = _calibration_from_cv(cfg, data, out / CHECKPOINT_FILE, best["epoch"])
+        temperature = calibration["temperature"]
+        log(f"done: kept the last epoch, {best['epoch']}; temperature {temperature:.4f} from the cross-validation "
+            f"{cfg.from_cv}")
     else:
         log(f"done: kept the last epoch, {best['epoch']}; no val held out, so no temperature fitted")
     return {

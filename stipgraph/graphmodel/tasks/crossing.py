@@ -179,6 +179,15 @@ class CrossingTask:
         onset = np.array([w.onset for w in samples.windows], dtype=bool)
         return scored_columns(cfg.protocol, logits), split_targets(cfg.protocol, samples, logits.shape[1]), onset
 
+    def interval_arrays(self, cfg: CrossingTrainConfig, samples: SampleSet, outputs: dict[str, np.ndarray]
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(labels, probabilities, video, onset flag) of the scored predictions, for bootstrap intervals:
+        (W, K) per future frame (paper) or (W,) per window (benchmark)."""
+        prob = scored_columns(cfg.protocol, apply_temperature(outputs["future_logits"], 1.0))
+        labels = split_targets(cfg.protocol, samples, outputs["future_logits"].shape[1])
+        videos = np.array([w.video for w in samples.windows])
+        return labels, prob, videos, np.array([w.onset for w in samples.windows], dtype=bool)
+
     def eval_config(self, run_cfg: CrossingTrainConfig, eval_cfg: EvalConfig, horizon: int) -> CrossingTrainConfig:
         """The run's settings with what `eval` overrides: protocol, subset, stride and the horizon."""
         protocol = eval_cfg.protocol or run_cfg.protocol

@@ -357,6 +357,12 @@ class LocationTask:
         """(window-label logits, labels, onset flags) for temperature scaling."""
         return outputs["cumulative_logits"][:, -1], samples.labels(), samples.onset()
 
+    def interval_arrays(self, cfg: LocationTrainConfig, samples: LocationSampleSet, outputs: dict[str, np.ndarray]
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(window labels, their probabilities, video, onset flag) for bootstrap intervals."""
+        prob = apply_temperature(outputs["cumulative_logits"][:, -1], 1.0)
+        return samples.labels(), prob, np.array([w.video for w in samples.windows]), samples.onset()
+
     def eval_config(self, run_cfg: LocationTrainConfig, eval_cfg: EvalConfig, horizon: int) -> LocationTrainConfig:
         """The run's settings with what `eval` may override: the stride and the horizon."""
         for name in ("protocol", "subset"):

@@ -1,0 +1,233 @@
+"""The bundled JAAD annotations -> a geometry cache -> grouped 5-fold cross-validation of every model under
+every protocol -> docs/results.md, its figures (docs/figures/) and the README's headline table.
+
+    make results                                   # = .venv/bin/python benchmarks/results.py
+    .venv/bin/python benchmarks/results.py --out out/results --docs docs --readme README.md
+
+Every figure is out of fold: each window is scored by a model that never saw its video (`stipgraph cv`,
+train and val videos pooled, the test split never read), with a 95% interval from a bootstrap over
+videos. Resumable: a finished cross-validation keeps its JSON and is not run again, and a killed one
+resumes at its next unfinished fold; rerun the same command. `--reduced` runs a small version on a
+given cache (the test of this script).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+GRAPH = ["--model", "graph"]
+"""The graph model as `train` and `cv` run it by default (its recipe lives in the model's defaults)."""
+PROTOCOLS = {
+    "paper_h30": ["--protocol", "paper", "--horizon", "30"],
+    "paper_h90": ["--protocol", "paper", "--horizon", "90"],
+    "benchmark_beh": ["--protocol", "benchmark", "--subset", "beh"],
+    "benchmark_all": ["--protocol", "benchmark", "--subset", "all"],
+}
+MODELS = {
+    "graph": GRAPH,
+    "boosted_switching": ["--model", "boosted_switching"],
+    "boosted": ["--model", "boosted"],
+    "concat": ["--model", "concat"],
+}
+EXTRA = {"paper_h60_graph": ["--protocol", "paper", "--horizon", "60", *GRAPH]}
+"""Runs beyond the table: the graph model at 60 frames, for the accuracy-per-future-frame figure."""
+TITLES = {"paper_h30": "Paper protocol, observe 30 frames, predict 30", "paper_h60": "observe 30, predict 60",
+          "paper_h90": "Paper protocol, observe 30 frames, predict 90", "benchmark_beh": "Benchmark protocol, JAAD_beh",
+          "benchmark_all": "Benchmark protocol, JAAD_all"}
+HEADLINE = {"paper_h30": ("accuracy_mean", "auc", "onset.auc"), "paper_h90": ("accuracy_mean", "auc", "onset.auc"),
+            "benchmark_beh": ("accuracy_mean", "auc_benchmark", "f1"),
+            "benchmark_all": ("accuracy_mean", "auc_benchmark", "f1")}
+"""The figures of each protocol the headline table shows (the issue's targets)."""
+COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
+README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def stipgraph(*args: str) -> None:
+    """Run one stipgraph command, failing loudly."""
+    print("$ stipgraph " + " ".join(args), file=sys.stderr, flush=True)
+    subprocess.run([sys.executable, "-m", "stipgraph", *args], check=True)
+
+
+def runs(reduced: bool) -> dict[str, list[str]]:
+    """Run name -> `stipgraph cv` options."""
+    if reduced:
+        small = ["--protocol", "paper", "--obs", "10", "--horizon", "6"]
+        return {"paper_h30_graph": [*small, *GRAPH, "--epochs", "1", "--set", "hidden_size=16"],
+                "paper_h30_boosted": [*small, "--model", "boosted"]}
+    table = {f"{protocol}_{model}": [*args, *MODELS[model]] for protocol, args in PROTOCOLS.items() for model in MODELS}
+    return {**table, **EXTRA}
+
+
+def value(result: dict[str, Any], key: str) -> tuple[float | None, list[float] | None]:
+    """(pooled out-of-fold value, 95% interval) of a metric key, `onset.auc` style for a subset's."""
+    point, bands = result["value"], result["metrics"]
+    for part in key.split(".")[:-1]:
+        point, bands = point.get(part) or {}, bands.get(part) or {}
+    name = key.split(".")[-1]
+    band = bands.get(name) or {}
+    return point.get(name), band.get("ci95")
+
+
+def cell(result: dict[str, Any], key: str) -> str:
+    point, band = value(result, key)
+    if point is None:
+        return "-"
+    return f"{point:.3f} [{band[0]:.3f}, {band[1]:.3f}]" if band else f"{point:.3f}"
+
+
+def best_model(results: dict[str, dict[str, Any]], protocol: str, key: str) -> str | None:
+    """The model with the highest pooled out-of-fold `key` under `protocol`."""
+    scored = {name.removeprefix(protocol + "_"): value(result, key)[0] for name, result in results.items()
+              if name.startswith(protocol + "_") and name.removeprefix(protocol + "_") in MODELS}
+    scored = {name: score for name, score in scored.items() if score is not None}
+    return max(scored, key=scored.get) if scored else None
+
+
+def headline(results: dict[str, dict[str, Any]]) -> str:
+    """The README table: per protocol and model, the headline figures with intervals; the best marked."""
+    lines = ["| protocol | model | " + " | ".join(["figure 1", "figure 2", "figure 3"]) + " |", "|---|---|---|---|---|"]
+    for protocol, keys in HEADLINE.items():
+        best = best_model(results, protocol, keys[1])
+        for model in MODELS:
+            result = results.get(f"{protocol}_{model}")
+            if result is None:
+                continue
+            name = f"**{model}**" if model == best else model
+            cells = [f"{key} {cell(result, key)}" for key in keys]
+            lines.append(f"| {TITLES[protocol]} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def protocol_table(results: dict[str, dict[str, Any]], protocol: str, commands: dict[str, str]) -> str:
+    head = "| model | windows | " + " | ".join(COLUMNS) + " | onset auc | crossing accuracy | temperature | cv options |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 6)]
+    for name, result in results.items():
+        if not name.startswith(protocol + "_"):
+            continue
+        model = name.removeprefix(protocol + "_")
+        cells = [cell(result, key) for key in COLUMNS]
+        lines.append(f"| {model} | {result['windows']} | " + " | ".join(cells)
+                     + f" | {cell(result, 'onset.auc')} | {cell(result, 'crossing.accuracy_mean')}"
+                     + f" | {result['temperature']:.3f} | `{commands[name]}` |")
+    return "\n".join(lines)
+
+
+def figures(results: dict[str, dict[str, Any]], out: Path, folder: Path) -> list[str]:
+    """The figures of docs/results.md: accuracy per future frame (30/60/90), reliability, training loss."""
+    from stipgraph.graphmodel import report
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    horizons = [(name, results[name]) for name in ("paper_h30_graph", "paper_h60_graph", "paper_h90_graph",
+                                                    "paper_h30_boosted_switching") if name in results]
+    if horizons:
+        labels = [f"{r['model']}, K={r['train']['horizon_frames']}" for _, r in horizons]
+        written.append(report.cv_horizon_curves([r for _, r in horizons], labels, out / "horizon_curves.png").name)
+    for name in ("paper_h30_graph", "benchmark_beh_graph"):
+        if name in results:
+            written.append(report.reliability_diagram(results[name], out / f"{name}.reliability.png",
+                                                      title=f"{name}: out-of-fold reliability").name)
+    csvs = sorted((folder / "cv" / "paper_h30_graph.folds").glob("r0_f*/run/metrics.csv"))
+    if csvs:
+        written.append(report.fold_loss_curves(csvs, [p.parts[-3] for p in csvs], out / "training_curves.png",
+                                               title="graph model, paper protocol K=30: training loss per fold").name)
+    return written
+
+
+def document(results: dict[str, dict[str, Any]], commands: dict[str, str], written: list[str], seconds: float,
+             reduced: bool) -> str:
+    """docs/results.md."""
+    parts = [
+        "# Results on JAAD, geometry mode, by cross-validation",
+        "",
+        "Every figure here is out of fold: grouped 5-fold cross-validation by video over all 206 labelled "
+        "videos of the bundled JAAD annotations (the default train and val splits pooled; the test split is "
+        "not part of this project's data and is never read). Folds are stratified by window label; each "
+        "fold's model trains on the other four folds with the settings shown and a fixed number of epochs, "
+        "nothing selected on the held-out fold. Each cell is the metric of the pooled out-of-fold "
+        "predictions and, in brackets, the 95% interval of a bootstrap over videos (1000 draws). A gain "
+        "smaller than the intervals is not a gain. `onset` windows are those not crossing at the last "
+        "observed frame, `crossing` the ones crossing then. The temperature is fitted on the out-of-fold "
+        "logits (`train --from-cv` gives it to the final model).",
+        "",
+        "Regenerate everything (resumable) with `make results`, which runs",
+        "",
+        "```",
+        "stipgraph features --dataset jaad --sample --out out/results/jaad_geometry.h5",
+        "stipgraph cv --cache out/results/jaad_geometry.h5 --folds 5 --json out/results/cv/NAME.json OPTIONS",
+        "```",
+        "",
+        f"for every row, with the OPTIONS of its last column. This run took {seconds / 60:.0f} minutes on "
+        f"{platform.processor() or platform.machine()} ({platform.node()}), {_cores()} cores"
+        + (" (reduced test run)" if reduced else "") + ".",
+        "",
+    ]
+    for protocol in (*PROTOCOLS, "paper_h60"):
+        if any(name.startswith(protocol + "_") for name in results):
+            parts += [f"## {TITLES[protocol]}", "", protocol_table(results, protocol, commands), ""]
+    if written:
+        parts += ["## Figures", ""] + [f"![{name}](figures/{name})" for name in written] + [""]
+    return "\n".join(parts)
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def update_readme(path: Path, table: str) -> None:
+    text = path.read_text()
+    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
+    if not pattern.search(text):
+        raise SystemExit(f"{path} has no {README_START} ... {README_END} block for the headline table")
+    path.write_text(pattern.sub(f"{README_START}\n{table}\n{README_END}", text))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("out/results"), help="working folder (caches, folds, JSON)")
+    parser.add_argument("--docs", type=Path, default=Path("docs"), help="where results.md and figures/ go")
+    parser.add_argument("--readme", type=Path, default=Path("README.md"), help="README to update ('none': leave it)")
+    parser.add_argument("--cache", type=Path, default=None, help="use this cache instead of extracting one")
+    parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--bootstrap", type=int, default=1000)
+    parser.add_argument("--reduced", action="store_true", help="a small run for the tests: two models, tiny settings")
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    args.out.mkdir(parents=True, exist_ok=True)
+    cache = args.cache or args.out / "jaad_geometry.h5"
+    if args.cache is None and not cache.exists():
+        stipgraph("features", "--dataset", "jaad", "--sample", "--out", str(cache), "--no-progress")
+    results, commands, seconds = {}, {}, {}
+    for name, options in runs(args.reduced).items():
+        json_out = args.out / "cv" / f"{name}.json"
+        commands[name] = " ".join(options)
+        if not json_out.exists():
+            begin = time.perf_counter()
+            stipgraph("cv", "--cache", str(cache), "--json", str(json_out), "--folds", str(args.folds),
+                      "--bootstrap", str(args.bootstrap), "--no-progress", *options)
+            seconds[name] = round(time.perf_counter() - begin, 1)
+        results[name] = json.loads(json_out.read_text())
+    total = time.perf_counter() - started
+    written = figures(results, args.docs / "figures", args.out)
+    (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced))
+    table = headline(results)
+    if str(args.readme) != "none":
+        update_readme(args.readme, table)
+    summary = {"seconds": seconds, "total_seconds": round(total, 1), "figures": written,
+               "best": {protocol: best_model(results, protocol, keys[1]) for protocol, keys in HEADLINE.items()}}
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()

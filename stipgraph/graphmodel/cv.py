@@ -1,0 +1,245 @@
+"""A feature cache and a training config -> grouped k-fold cross-validation over every labelled video (the
+train and val splits together; the test split is never read): one run per fold, out-of-fold predictions
+of every window, metrics of the pooled predictions with video-bootstrap 95% intervals, as JSON.
+
+Folds are disjoint by video and stratified by window label (scikit-learn's StratifiedGroupKFold, shuffled
+by the fold seed; every fold must hold both classes). A fold's model trains on the other folds' videos
+with nothing selected on the held-out fold: a fixed number of epochs, the last kept (`train_splits`
+train and val, no early stopping, no val calibration). Repeats reshuffle the folds with other seeds. A
+finished fold leaves its predictions in `<out>/r<repeat>_f<fold>/oof.npz`; a killed cv, run again with the
+same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sklearn.model_selection import StratifiedGroupKFold
+from tqdm import tqdm
+
+from stipgraph.cache.reader import open_cache
+from stipgraph.errors import InputError
+from stipgraph.graphmodel import rundir, train
+from stipgraph.graphmodel.bootstrap import DRAWS, combine, metric_replicates, summarise
+from stipgraph.graphmodel.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
+from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
+from stipgraph.io import canonical_json, write_atomic, write_json_atomic
+
+CV_CONFIG_FILE = "cv_config.json"
+OOF_FILE = "oof.npz"
+FORMAT = 1
+
+
+@dataclass
+class CVConfig:
+    """`stipgraph cv`: the training config of every fold, the folds, and where results go."""
+
+    train: TrainConfig  # the model and its settings; its train_splits and videos are the cv's to set
+    json_out: Path
+    out: Path | None = None  # the fold runs; None: beside json_out, `<stem>.folds/`
+    folds: int = 5
+    repeats: int = 1
+    fold_seed: int = 0  # repeat r shuffles with fold_seed + r
+    bootstrap: int = DRAWS
+    progress: bool = True
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.out) if self.out is not None else Path(self.json_out).with_suffix(".folds")
+
+
+def assign_folds(videos: np.ndarray, labels: np.ndarray, folds: int, seed: int) -> list[list[str]]:
+    """Held-out videos of each of `folds` folds: disjoint, stratified by window label, grouped by video."""
+    names = np.unique(videos)
+    if folds < 2 or folds > len(names):
+        raise InputError(f"folds must be in 2..{len(names)} (the labelled videos with windows), not {folds}")
+    splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
+    held = []
+    for _, test in splitter.split(np.zeros(len(labels)), labels, groups=videos):
+        if np.unique(labels[test]).size < 2:
+            raise InputError(f"fold {len(held) + 1} of {folds} (seed {seed}) holds windows of one class only; "
+                             "use fewer folds")
+        held.append(sorted(set(videos[test].tolist())))
+    return held
+
+
+def _identity(cfg: CVConfig, train_cfg: TrainConfig) -> dict[str, Any]:
+    """What a resumed cv must share with the interrupted one."""
+    settings = {k: v for k, v in train_cfg.to_dict().items() if k not in train.RUNTIME_FIELDS}
+    return {"format": FORMAT, "train": settings, "folds": cfg.folds, "repeats": cfg.repeats,
+            "fold_seed": cfg.fold_seed}
+
+
+def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
+    folder = cfg.folder
+    record = folder / CV_CONFIG_FILE
+    if record.is_file():
+        try:
+            stored = json.loads(record.read_text())
+        except (OSError, ValueError) as error:
+            raise InputError(f"unreadable cv record ({error}); remove the folder to start over", record) from None
+        if canonical_json(stored) != canonical_json(identity):
+            raise InputError("holds folds of a cross-validation with other options; rerun with the same ones to "
+                             "resume it, or give another --out (or --json)", folder)
+    else:
+        write_json_atomic(record, identity)
+    return folder
+
+
+def _save_oof(path: Path, held_out: list[str], keys: list[tuple[str, str, int]], outputs: dict[str, np.ndarray],
+              epochs_run: int) -> None:
+    arrays = {f"output_{name}": values for name, values in outputs.items()}
+    arrays.update(videos=np.array(held_out), window_video=np.array([k[0] for k in keys]),
+                  window_track=np.array([k[1] for k in keys]), window_start=np.array([k[2] for k in keys]),
+                  epochs_run=np.array(epochs_run))
+    write_atomic(path, lambda handle: np.savez(handle, **arrays))
+
+
+def _load_oof(path: Path, held_out: list[str]) -> dict[str, Any] | None:
+    """A finished fold's predictions, or None when it is not finished (or belongs to other folds)."""
+    if not path.is_file():
+        return None
+    with np.load(path) as data:
+        if data["videos"].tolist() != held_out:
+            return None
+        keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
+                        data["window_start"].astype(int).tolist()))
+        outputs = {name.removeprefix("output_"): data[name] for name in data.files if name.startswith("output_")}
+        return {"keys": keys, "outputs": outputs, "epochs_run": int(data["epochs_run"])}
+
+
+def _key(window: Any) -> tuple[str, str, int]:
+    return (str(window.video), str(getattr(window, "track", "")), int(window.start))
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return value
+
+
+def run_cv(cfg: CVConfig) -> dict[str, Any]:
+    """Cross-validate `cfg.train` over the labelled videos; writes `cfg.json_out` and returns its content."""
+    started = time.perf_counter()
+    spec, train_cfg = train.resolve(dataclasses.replace(cfg.train, train_splits=LABELLED_SPLITS, videos=None,
+                                                        resume=False))
+    task = spec.task
+    if cfg.repeats < 1:
+        raise InputError(f"repeats must be a positive whole number, not {cfg.repeats}")
+    with open_cache(train_cfg.cache) as cache:
+        identity_of_cache = cache.identity()
+        everything = task.sample_set(cache, LABELLED_SPLITS, train_cfg)
+        labelled_videos = sorted({row["video"] for row in cache.rows(LABELLED_SPLITS)})
+    videos = np.array([w.video for w in everything.windows])
+    labels = np.array([int(w.label) for w in everything.windows])
+    identity = {**_identity(cfg, train_cfg), "cache": identity_of_cache}
+    folder = _open_folder(cfg, identity)
+    plan = [(repeat, fold, held) for repeat in range(cfg.repeats)
+            for fold, held in enumerate(assign_folds(videos, labels, cfg.folds, cfg.fold_seed + repeat))]
+    row_of = {_key(w): i for i, w in enumerate(everything.windows)}
+    pooled: list[dict[str, np.ndarray]] = []
+    fold_results = []
+    bar = tqdm(plan, desc=f"cv {spec.name}", unit="fold", file=sys.stderr, disable=not cfg.progress)
+    for repeat, fold, held in bar:
+        fold_dir = folder / f"r{repeat}_f{fold}"
+        with open_cache(train_cfg.cache) as cache:
+            held_set = task.sample_set(cache, LABELLED_SPLITS, train_cfg, held)
+        done = _load_oof(fold_dir / OOF_FILE, held)
+        if done is None:
+            training = tuple(video for video in labelled_videos if video not in set(held))
+            summary = train.run(dataclasses.replace(train_cfg, out=fold_dir / "run", videos=training, resume=True,
+                                                    progress=False))
+            loaded = rundir.load_run(fold_dir / "run", train_cfg.device)
+            done = {"keys": [_key(w) for w in held_set.windows], "outputs": loaded.predict(held_set, loaded.horizon),
+                    "epochs_run": int(summary.get("epochs_run", 1))}
+            _save_oof(fold_dir / OOF_FILE, held, done["keys"], done["outputs"], done["epochs_run"])
+        if done["keys"] != [_key(w) for w in held_set.windows]:
+            raise InputError("its predictions are of other windows than the fold's; remove it to redo the fold",
+                             fold_dir / OOF_FILE)
+        rows = np.array([row_of[key] for key in done["keys"]], dtype=np.int64)
+        fold_results.append({"repeat": repeat, "fold": fold, "videos": held, "windows": len(rows),
+                             "epochs_run": done["epochs_run"],
+                             "metrics": _json_ready(task.metrics(train_cfg, held_set, done["outputs"]))})
+        if repeat == len(pooled):
+            pooled.append({name: np.full((len(everything),) + values.shape[1:], np.nan)
+                           for name, values in done["outputs"].items()})
+        for name, values in done["outputs"].items():
+            pooled[repeat][name][rows] = values
+        bar.set_postfix(repeat=repeat, fold=fold)
+    bar.close()
+    if any(np.isnan(values).any() for outputs in pooled for values in outputs.values()):
+        raise InputError("the folds did not predict every window", folder)
+    result = _summarise(cfg, spec, train_cfg, task, everything, pooled, fold_results)
+    result["cache"] = identity_of_cache
+    result["seconds"] = round(time.perf_counter() - started, 1)
+    write_json_atomic(cfg.json_out, result)
+    return result
+
+
+def _summarise(cfg: CVConfig, spec: Any, train_cfg: TrainConfig, task: Any, everything: Any,
+               pooled: list[dict[str, np.ndarray]], fold_results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The JSON of a cv: `value`, the metrics of the pooled out-of-fold predictions (the mean over
+    repeats); `metrics`, each with the mean and 95% interval of a video bootstrap (the repeats'
+    draws together); a temperature fitted on the out-of-fold logits; and each fold's own metrics."""
+    metrics, replicates, logits_all, labels_all = [], [], [], []
+    for repeat, outputs in enumerate(pooled):
+        metrics.append(task.metrics(train_cfg, everything, outputs))
+        labels, prob, videos, onset = task.interval_arrays(train_cfg, everything, outputs)
+        replicates.append(metric_replicates(labels, prob, videos, onset, draws=cfg.bootstrap, seed=repeat))
+        logits, calibration_labels, _ = task.calibration_data(train_cfg, everything, outputs)
+        logits_all.append(np.asarray(logits).reshape(-1))
+        labels_all.append(np.asarray(calibration_labels).reshape(-1))
+    calibration = calibration_record(np.concatenate(logits_all), np.concatenate(labels_all), fitted_on="cv",
+                                     **task.describe(train_cfg), horizon=int(train_cfg.horizon_frames),
+                                     windows=len(everything) * len(pooled))
+    scores, labels = logits_all[0], labels_all[0]
+    after = apply_temperature(scores, calibration["temperature"])
+    reliability = {"n_bins": RELIABILITY_BINS, "before": reliability_bins(labels, apply_temperature(scores, 1.0)),
+                   "after": reliability_bins(labels, after)}
+    return {
+        "model": spec.name,
+        "task": spec.task_name,
+        "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("resume", "out", "videos")},
+        "folds": cfg.folds,
+        "repeats": cfg.repeats,
+        "fold_seed": cfg.fold_seed,
+        "videos": len({w.video for w in everything.windows}),
+        "windows": len(everything),
+        "value": _json_ready(metrics[0] if len(metrics) == 1 else _mean_of(metrics)),
+        "metrics": _json_ready(summarise(combine(replicates))),
+        "calibration": _json_ready(calibration),
+        "temperature": calibration["temperature"],
+        "ece": calibration["ece_before"],
+        "ece_calibrated": calibration["ece_after"],
+        "reliability": _json_ready(reliability),
+        "per_fold": fold_results,
+    }
+
+
+def _mean_of(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Key by key mean of several metric dicts (repeats), nested blocks and lists included."""
+    out: dict[str, Any] = {}
+    for key, first in results[0].items():
+        values = [r.get(key) for r in results]
+        if isinstance(first, dict):
+            out[key] = _mean_of([v for v in values if isinstance(v, dict)])
+        elif isinstance(first, list):
+            out[key] = [float(np.mean([v[i] for v in values if v[i] is not None])) if any(
+                v[i] is not None for v in values) else None for i in range(len(first))]
+        elif isinstance(first, (int, float)) and not isinstance(first, bool):
+            defined = [v for v in values if isinstance(v, (int, float))]
+            out[key] = float(np.mean(defined)) if defined else None
+        else:
+            out[key] = first
+    return out
