@@ -45,6 +45,11 @@ class Window:
         """One past the last observed index."""
         return self.start + self.obs
 
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """(video, track, start): what names a window across sample sets."""
+        return (self.video, self.track, self.start)
+
 
 def paper_windows(
     tracks: Iterable[TrackTargets], obs_frames: int = 30, horizon_frames: int = 30, stride_frames: int = 10

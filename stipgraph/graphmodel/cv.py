@@ -115,10 +115,6 @@ def _load_oof(path: Path, held_out: list[str]) -> dict[str, Any] | None:
         return {"keys": keys, "outputs": outputs, "epochs_run": int(data["epochs_run"])}
 
 
-def _key(window: Any) -> tuple[str, str, int]:
-    return (str(window.video), str(getattr(window, "track", "")), int(window.start))
-
-
 def _json_ready(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _json_ready(v) for k, v in value.items()}
@@ -147,7 +143,7 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
     folder = _open_folder(cfg, identity)
     plan = [(repeat, fold, held) for repeat in range(cfg.repeats)
             for fold, held in enumerate(assign_folds(videos, labels, cfg.folds, cfg.fold_seed + repeat))]
-    row_of = {_key(w): i for i, w in enumerate(everything.windows)}
+    row_of = {w.key: i for i, w in enumerate(everything.windows)}
     pooled: list[dict[str, np.ndarray]] = []
     fold_results = []
     bar = tqdm(plan, desc=f"cv {spec.name}", unit="fold", file=sys.stderr, disable=not cfg.progress)
@@ -161,10 +157,10 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
             summary = train.run(dataclasses.replace(train_cfg, out=fold_dir / "run", videos=training, resume=True,
                                                     progress=False))
             loaded = rundir.load_run(fold_dir / "run", train_cfg.device)
-            done = {"keys": [_key(w) for w in held_set.windows], "outputs": loaded.predict(held_set, loaded.horizon),
+            done = {"keys": [w.key for w in held_set.windows], "outputs": loaded.predict(held_set, loaded.horizon),
                     "epochs_run": int(summary.get("epochs_run", 1))}
             _save_oof(fold_dir / OOF_FILE, held, done["keys"], done["outputs"], done["epochs_run"])
-        if done["keys"] != [_key(w) for w in held_set.windows]:
+        if done["keys"] != [w.key for w in held_set.windows]:
             raise InputError("its predictions are of other windows than the fold's; remove it to redo the fold",
                              fold_dir / OOF_FILE)
         rows = np.array([row_of[key] for key in done["keys"]], dtype=np.int64)

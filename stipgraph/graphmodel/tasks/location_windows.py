@@ -158,6 +158,11 @@ class LocationWindow:
         """One past the last observed frame."""
         return self.start + self.obs
 
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """(video, "", start): what names a window across sample sets (a location window has no track)."""
+        return (self.video, "", self.start)
+
 
 def location_windows(
     video: str, occupancy: np.ndarray, obs_frames: int = 30, horizon_frames: int = 30, stride_frames: int = 10
