@@ -1,0 +1,324 @@
+"""A trained recurrent `GraphIntentModel` -> its online step: one frame's inputs for P pedestrians and their
+recurrent states in, future crossing logits (P, K) and the next states out.
+
+Offline, a window of T observed frames starts every GRU at zero at its first frame. To give at
+every frame exactly the prediction of the window of the last T frames ending there, each
+pedestrian carries C = ceil(T / stride) staggered chains: chain slot k holds the GRU states of
+the window that started at some earlier row of the track. A step first zeroes the slot whose
+window starts at this row (rows that are multiples of `stride`), advances every chain by the
+frame in one batched pass over (P, C), then reads out the oldest live chain: the prediction
+GRU is unrolled for K steps from that chain's aggregated state only. With stride 1 (the
+default) the oldest chain has seen exactly T frames from row T - 1 on; before that it is the
+chain started at the track's first row, the window of every frame seen so far (`complete`
+False). With stride s, complete windows end every s rows and the rows between read a window
+of T - s + 1 to T frames.
+
+Rows count a track's own frames (the rows of its cache arrays), so a track absent for a few
+frames continues where it was. What does not depend on the chain is computed once per
+pedestrian: the embeddings, the input projections of the pedestrian and context GRUs, the object
+nodes and their first graph transform; only the last graph layer's pedestrian and context rows
+are formed. The numbers equal `GraphIntentModel.forward` on the window up to float rounding
+(tests/test_graphmodel_models_online.py checks every switch the step supports).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from stipgraph.graphmodel.models.graph import GraphIntentModel
+from stipgraph.graphmodel.models.layers import (
+    BOX_MOTION_LAGS,
+    box_motion,
+    build_adjacency,
+    build_full_adjacency,
+    masked_pool,
+    normalise_adjacency,
+    switching_logits,
+)
+
+FRAME_INPUTS = ("pedestrian", "context", "objects", "spatial", "object_mask", "context_spatial", "object_class")
+"""One frame of the model's INPUT_KEYS: (P, Dp), (P, Dc), (P, N, Do), (P, N, 8), (P, N) bool, (P, 8), (P, N) int64."""
+RECURRENT_GRUS = ("pedestrian_gru", "context_gru", "extra_context_gru", "aggregate_gru")
+"""The GRUs whose states a chain carries, in the order of the state tensor's third axis (those the model has)."""
+
+
+def supports_online_step(model: nn.Module) -> bool:
+    """True for the networks `OnlineGraphStep` runs: graph and concat models with temporal GRUs."""
+    return isinstance(model, GraphIntentModel) and bool(model.config.temporal)
+
+
+def _gru_cell(gru: nn.GRU, input_gates: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+    """One step of a one-layer `nn.GRU` from its input projection `input_gates` (..., 3H), broadcast
+    against `hidden` (..., H): PyTorch's GRU equations, r and z gates first, then n."""
+    hidden_gates = F.linear(hidden, gru.weight_hh_l0, gru.bias_hh_l0)  # (..., 3H)
+    size = hidden.shape[-1]
+    reset_update = hidden_gates[..., : 2 * size].add_(input_gates[..., : 2 * size]).sigmoid_()  # in place: r, z
+    new = torch.addcmul(input_gates[..., 2 * size :], reset_update[..., :size], hidden_gates[..., 2 * size :]).tanh_()
+    return torch.lerp(new, hidden, reset_update[..., size:])  # (1 - z) n + z h
+
+
+def _input_gates(gru: nn.GRU, values: torch.Tensor) -> torch.Tensor:
+    return F.linear(values, gru.weight_ih_l0, gru.bias_ih_l0)
+
+
+def _object_terms(weights: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
+    """weights (P, C, m, N) @ objects (P, 1 or C, N, H) -> (P, C, m, H); objects shared by every chain
+    take one batched product per pedestrian instead of one per chain."""
+    if objects.shape[1] != 1:
+        return weights @ objects
+    batch, chains, wanted, count = weights.shape
+    return torch.bmm(weights.reshape(batch, chains * wanted, count), objects.squeeze(1)).view(batch, chains, wanted, -1)
+
+
+def _mix(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
+    """A Y for the first m nodes: adjacency (P, C, m, M); Y's pedestrian and context rows (P, C, R, H) and
+    object rows (P, 1 or C, N, H) -> (P, C, m, H)."""
+    count = rows.shape[2]
+    among_rows = adjacency[..., :count].contiguous()  # (P, C, m, R): tiny products, as broadcast sums, not bmm
+    mixed = among_rows[..., :1].unsqueeze(-1) * rows[:, :, :1].unsqueeze(2)  # (P, C, m, 1, H)
+    for index in range(1, count):
+        mixed = mixed + among_rows[..., index : index + 1].unsqueeze(-1) * rows[:, :, index : index + 1].unsqueeze(2)
+    return mixed.squeeze(3) + _object_terms(adjacency[..., count:], objects)
+
+
+def _layer(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor, weight: torch.Tensor, star: bool,
+           rows_only: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """One graph layer A X W: adjacency (P, C, M, M), rows (P, C, R, H) (pedestrian, context), objects
+    (P, 1 or C, N, H) -> the next rows and objects (None with `rows_only`, the last layer).
+
+    Where objects are still shared by every chain, W is applied first (one product per object
+    rather than per chain); otherwise, as the model does, after mixing, and with `rows_only` only
+    to the rows read out. In the star graph (`star`) an object row mixes only the pedestrian and
+    itself, so its zero entries are skipped.
+    """
+    count = rows.shape[2]
+    wanted = count if rows_only else adjacency.shape[2]
+    if objects.shape[1] == 1 and not rows_only:
+        rows, objects = rows @ weight, objects @ weight
+        mixed_rows = _mix(adjacency[:, :, :count], rows, objects)
+        pedestrian, mixed = rows[:, :, :1], None
+    else:
+        mixed = _mix(adjacency[:, :, :count] if star or rows_only else adjacency[:, :, :wanted], rows, objects)
+        if rows_only:
+            return mixed @ weight, None
+        mixed_rows = mixed[:, :, :count] @ weight
+        pedestrian, objects = rows[:, :, :1] @ weight, objects @ weight
+    if not star:
+        if mixed is None:
+            return mixed_rows, _mix(adjacency[:, :, count:], rows, objects)
+        return mixed_rows, mixed[:, :, count:] @ weight
+    # small coefficient views made contiguous, so the (P, C, N, H) results get a contiguous, vectorised layout
+    diagonal = torch.diagonal(adjacency, dim1=-2, dim2=-1)[:, :, count:].unsqueeze(-1).contiguous()  # (P, C, N, 1)
+    to_pedestrian = adjacency[:, :, count:, :1].contiguous()  # (P, C, N, 1)
+    return mixed_rows, torch.addcmul(to_pedestrian * pedestrian, diagonal, objects)  # (P, C, N, H)
+
+
+class OnlineGraphStep(nn.Module):
+    """The online step of a temporal graph (or concat) model, for `obs_frames` T and `stride`.
+
+    `forward` takes the frame inputs named by `input_names` (FRAME_INPUTS the model reads, then
+    `row` (P,) int64: the pedestrian's row, 0 at its first frame, `state` (P, C, G, H) and, with
+    box motion, `box_history` (P, 15, 8): the context_spatial rows before this one) and returns
+    `future_logits` (P, K), `complete` (P,) bool, the next `state` (and `box_history`). Rows 0
+    need no particular state: the step zeroes what a new window needs.
+    """
+
+    def __init__(self, model: GraphIntentModel, obs_frames: int, stride: int = 1):
+        super().__init__()
+        if not supports_online_step(model):
+            raise ValueError("the online step needs a graph or concat model with temporal GRUs")
+        if obs_frames < 1 or stride < 1 or stride > obs_frames:
+            raise ValueError(f"need 1 <= stride <= obs_frames, got obs_frames {obs_frames}, stride {stride}")
+        self.model = model.eval()
+        self.config = model.config
+        self.obs_frames = int(obs_frames)
+        self.stride = int(stride)
+        self.chains = math.ceil(self.obs_frames / self.stride)
+        self.hidden = int(self.config.hidden_size)
+        self.grus = tuple(name for name in RECURRENT_GRUS if hasattr(model, name))
+        self.history = max(BOX_MOTION_LAGS) if self.config.box_motion else 0
+        uses = ["pedestrian", "context_spatial"] if self.config.box_motion or model.has_edges else ["pedestrian"]
+        if model.uses_context:
+            uses.append("context")
+        if model.uses_objects:
+            uses += ["objects", "spatial", "object_mask"]
+            if self.config.features == "with_object_class":
+                uses.append("object_class")
+        self.frame_inputs = tuple(name for name in FRAME_INPUTS if name in uses)
+        self.input_names = self.frame_inputs + ("row", "state") + (("box_history",) if self.history else ())
+        self.output_names = ("future_logits", "complete", "next_state") + (("next_box_history",) if self.history else ())
+        self.eval()
+
+    def initial_state(self, count: int) -> torch.Tensor:
+        """Zero states (count, C, G, H) of `count` new pedestrians."""
+        return torch.zeros(count, self.chains, len(self.grus), self.hidden)
+
+    def initial_box_history(self, count: int) -> torch.Tensor:
+        """Box histories (count, 15, 8) of `count` new pedestrians (overwritten at their row 0)."""
+        return torch.zeros(count, self.history, 8)
+
+    def _schedule(self, row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per pedestrian: the slots (P, C) to zero now, each slot's rows seen before this one (P, C),
+        the slot read out (P,) and whether it spans exactly T rows (P,)."""
+        slots = torch.arange(self.chains, device=row.device)
+        count = torch.div(row, self.stride, rounding_mode="floor")  # windows started before or at this row, minus 1
+        starts_now = torch.remainder(row, self.stride) == 0
+        reset = starts_now.unsqueeze(1) & (slots.unsqueeze(0) == torch.remainder(count, self.chains).unsqueeze(1))
+        latest = count.unsqueeze(1) - torch.remainder(count.unsqueeze(1) - slots.unsqueeze(0), self.chains)  # (P, C)
+        age = (row.unsqueeze(1) - latest * self.stride).clamp(min=0)
+        first = (row - self.obs_frames + 1).clamp(min=0)
+        oldest = torch.div(first + self.stride - 1, self.stride, rounding_mode="floor")  # first window still live
+        read = torch.remainder(oldest, self.chains)
+        complete = row - oldest * self.stride + 1 == self.obs_frames
+        return reset, age, read, complete
+
+    def _pedestrian_input(self, pedestrian: torch.Tensor, context_spatial: torch.Tensor, history: torch.Tensor,
+                          age: torch.Tensor) -> torch.Tensor:
+        """The embedded pedestrian node input: (P, 1, H), or (P, C, H) with box motion (each chain's own
+        window start decides which earlier rows its motion reads)."""
+        model = self.model
+        standard = model._standardise("pedestrian", pedestrian)  # (P, Dp)
+        if not self.history:
+            return model.embed_pedestrian(standard).unsqueeze(1)
+        rows = torch.cat([history, context_spatial.unsqueeze(1)], dim=1)  # (P, L + 1, 8)
+        length = rows.shape[1]
+        positions = torch.arange(length, device=rows.device)
+        first = (length - 1 - age.clamp(max=length - 1)).unsqueeze(-1)  # (P, C, 1): the chain's first row
+        index = torch.maximum(positions.view(1, 1, -1), first)  # (P, C, L + 1): rows before it repeat it
+        window = torch.gather(rows.unsqueeze(1).expand(-1, self.chains, -1, -1), 2,
+                              index.unsqueeze(-1).expand(-1, -1, -1, 8))  # (P, C, L + 1, 8)
+        motion = box_motion(window.flatten(0, 1))[:, -1].view(rows.shape[0], self.chains, -1)  # (P, C, 4 + 4 * lags)
+        joined = torch.cat([standard.unsqueeze(1).expand(-1, self.chains, -1), motion], dim=-1)
+        return model.embed_pedestrian(joined)
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Inputs in `input_names` order -> outputs in `output_names` order (see the class docstring)."""
+        named = dict(zip(self.input_names, inputs))
+        model, config = self.model, self.config
+        row, state = named["row"], named["state"]
+        reset, age, read, complete = self._schedule(row)
+        state = state * (~reset).to(state.dtype).view(*reset.shape, 1, 1)  # (P, C, G, H)
+        hidden = {name: state[:, :, index] for index, name in enumerate(self.grus)}
+        new: dict[str, torch.Tensor] = {}
+        context_spatial = named.get("context_spatial")
+        history = named.get("box_history")
+        if history is not None:
+            first_row = (row == 0).view(-1, 1, 1)
+            history = torch.where(first_row, context_spatial.unsqueeze(1).expand_as(history), history)
+
+        pedestrian = self._pedestrian_input(named["pedestrian"], context_spatial, history, age)  # (P, 1 or C, H)
+        if "pedestrian_gru" in hidden:
+            new["pedestrian_gru"] = _gru_cell(model.pedestrian_gru, _input_gates(model.pedestrian_gru, pedestrian),
+                                              hidden["pedestrian_gru"])
+            pedestrian_state = new["pedestrian_gru"]  # (P, C, H)
+        else:
+            pedestrian_state = pedestrian.expand(-1, self.chains, -1)
+        batch = pedestrian_state.shape[0]
+        if model.uses_context:
+            context_input = model.embed_context(model._standardise("context", named["context"]))  # (P, H)
+        object_state = mask = mask_f = std_spatial = None
+        if model.uses_objects:
+            mask = named["object_mask"].bool()  # (P, N)
+            mask_f = mask.unsqueeze(-1).to(pedestrian_state.dtype)  # (P, N, 1)
+            std_spatial = model._standardise("spatial", named["spatial"]) * mask_f  # (P, N, 8)
+            object_state = model.embed_object(model._standardise("objects", named["objects"]))  # (P, N, H)
+            if config.features == "with_object_class":
+                classes = named["object_class"].long().clamp(0, config.n_object_classes - 1)
+                object_state = object_state + model.embed_class(classes)
+            object_state = object_state * mask_f
+            if config.model == "concat":
+                frame_mask = mask_f.unsqueeze(1)  # (P, 1, N, 1): one frame in the model's layout
+                mean_state, max_state = masked_pool(object_state.unsqueeze(1), frame_mask)  # (P, 1, H) each
+                mean_spatial, max_spatial = masked_pool(std_spatial.unsqueeze(1), frame_mask)  # (P, 1, 8) each
+                union = torch.cat([mean_state, max_state, mean_spatial, max_spatial, frame_mask.mean(2)], dim=-1)
+                context_input = context_input + model.embed_union(union).squeeze(1)
+        context_state = None
+        if model.uses_context:
+            new["context_gru"] = _gru_cell(model.context_gru, _input_gates(model.context_gru, context_input).unsqueeze(1),
+                                           hidden["context_gru"])
+            context_state = new["context_gru"]  # (P, C, H)
+
+        parts = self._graph(pedestrian_state, context_state, object_state, mask, mask_f, std_spatial,
+                            named.get("spatial"), context_spatial)
+        if config.context_gru:
+            refined_objects = parts.pop()  # (P, C, H)
+            new["extra_context_gru"] = _gru_cell(model.extra_context_gru,
+                                                 _input_gates(model.extra_context_gru, refined_objects),
+                                                 hidden["extra_context_gru"])
+            parts.append(new["extra_context_gru"])
+        refined = torch.cat(parts, dim=-1)  # (P, C, width)
+        aggregated = _gru_cell(model.aggregate_gru, _input_gates(model.aggregate_gru, refined), hidden["aggregate_gru"])
+        new["aggregate_gru"] = aggregated
+        next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
+
+        last = aggregated[torch.arange(batch, device=row.device), read]  # (P, H): the oldest chain
+        seed = last.unsqueeze(1).expand(-1, config.horizon_frames, -1).contiguous()  # (P, K, H)
+        future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
+        if config.future_head == "switching":
+            future_logits = switching_logits(model.observed_head(last), model.future_head(future))
+        else:
+            future_logits = model.future_head(future).squeeze(-1)  # (P, K)
+        outputs = (future_logits, complete, next_state)
+        if history is not None:
+            outputs += (torch.cat([history[:, 1:], context_spatial.unsqueeze(1)], dim=1),)
+        return outputs
+
+    def _graph(self, pedestrian_state: torch.Tensor, context_state: torch.Tensor | None,
+               object_state: torch.Tensor | None, mask: torch.Tensor | None, mask_f: torch.Tensor | None,
+               std_spatial: torch.Tensor | None, spatial: torch.Tensor | None,
+               context_spatial: torch.Tensor | None) -> list[torch.Tensor]:
+        """Graph convolution over (P, C) star graphs -> the refined pedestrian, context and (with the extra
+        context GRU) pooled object rows (P, C, H) each, as `GraphIntentModel.forward` reads them out."""
+        model, config = self.model, self.config
+        chains = self.chains
+        rows = [pedestrian_state.unsqueeze(2)]
+        if context_state is not None:
+            rows.append(context_state.unsqueeze(2))
+        adjacency = None
+        if model.has_edges:
+            hidden = self.hidden
+            weight, bias = model.edge_pedestrian.weight, model.edge_pedestrian.bias
+            keys = F.linear(pedestrian_state, weight[:, :hidden])  # (P, C, E): P's pedestrian half
+            values = F.relu(model.edge_object(object_state))  # (P, N, E)
+            spatial_part = F.linear(std_spatial, weight[:, hidden:], bias)  # (P, N, E)
+            object_weights = torch.sigmoid((F.relu(keys.unsqueeze(2) + spatial_part.unsqueeze(1))
+                                            * values.unsqueeze(1)).sum(-1))  # (P, C, N)
+            object_weights = object_weights * mask.unsqueeze(1).to(object_weights.dtype)
+            context_key = F.linear(model._standardise("context_spatial", context_spatial), weight[:, hidden:], bias)
+            context_weight = torch.sigmoid((F.relu(keys + context_key.unsqueeze(1))
+                                            * F.relu(model.edge_context(context_state))).sum(-1))  # (P, C)
+            edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (P, C, N+1)
+            chain_mask = mask.unsqueeze(1).expand(-1, chains, -1)  # (P, C, N)
+            if config.graph_type == "fully_connected":
+                spatial_f = (spatial * mask_f).unsqueeze(1).expand(-1, chains, -1, -1)
+                pairs = model._pair_weights(context_state, object_state.unsqueeze(1).expand(-1, chains, -1, -1),
+                                            spatial_f, context_spatial.unsqueeze(1).expand(-1, chains, -1))
+                adjacency = build_full_adjacency(edge_weights, pairs, chain_mask)
+            else:
+                adjacency = build_adjacency(edge_weights, chain_mask)
+            adjacency = normalise_adjacency(adjacency, config.adjacency_norm)  # (P, C, M, M)
+        layers = config.graph_layers if model.has_graph else 0
+        keep_objects = bool(config.context_gru)
+        rows = torch.cat(rows, dim=2)  # (P, C, R, H)
+        objects = object_state.unsqueeze(1) if object_state is not None else None  # (P, 1, N, H): no chain axis yet
+        star = config.graph_type == "star"
+        for layer in range(layers):
+            weight = model._graph_weight(layer)
+            last = layer == layers - 1
+            if adjacency is None:
+                rows = rows @ weight
+                objects = None if objects is None else objects @ weight
+            else:
+                rows, objects = _layer(adjacency, rows, objects, weight, star, last and not keep_objects)
+            if not last:
+                rows = F.relu(rows)
+                objects = None if objects is None else F.relu(objects)
+        parts = list(rows.expand(-1, chains, -1, -1).unbind(2))
+        if keep_objects:
+            pooled, _ = masked_pool(objects.expand(-1, chains, -1, -1), mask_f.unsqueeze(1))  # (P, C, H)
+            parts.append(pooled)
+        return parts
