@@ -76,6 +76,7 @@ class ContextSpec:
     person_count_scale: float = 10.0
     known_flags: tuple[str, ...] = ()
     derive: Callable[[Video], dict[str, np.ndarray]] | None = None  # extra (or replaced) per-frame values
+    lookback: Callable[[float], int] | None = None  # fps -> earlier frames `derive` reads for one frame's values
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -125,6 +126,7 @@ def pie_context_spec() -> ContextSpec:
         ),
         known_flags=("traffic_known", "vehicle_known"),
         derive=ego_motion_context,
+        lookback=ego_motion_lookback,
     )
 
 
@@ -207,6 +209,12 @@ def _trailing_change(
     return np.divide(change, elapsed, out=np.zeros(len(values)), where=valid)
 
 
+def ego_motion_lookback(fps: float) -> int:
+    """Frames back `ego_motion_context` reads for one frame: twice the manifest's `window_s` at `fps`."""
+    window_s = load_manifest("pie")["vehicle_action_thresholds"]["window_s"]
+    return 2 * max(1, int(round(window_s * fps)))
+
+
 def ego_motion_context(video: Video) -> dict[str, np.ndarray]:
     """Causal ego-motion arrays of a PIE video from OBD speed (km/h) and heading (degrees).
 
@@ -223,7 +231,7 @@ def ego_motion_context(video: Video) -> dict[str, np.ndarray]:
     speed = _frame_values(video, "obd_speed").astype(np.float64)
     heading = _frame_values(video, "heading_angle").astype(np.float64)
     known = _frame_values(video, "vehicle_known").astype(np.int64)
-    lag = 2 * max(1, int(round(thresholds["window_s"] * video.fps)))
+    lag = ego_motion_lookback(video.fps)
     acceleration = _trailing_change(speed, known, lag, video.fps)
     heading_rate = _trailing_change(heading, known, lag, video.fps, wrap=360.0)
     action = np.where(speed < thresholds["slow_kmh"], words.index("moving_slow"), words.index("moving_fast"))
@@ -385,6 +393,29 @@ def union_mask(ped_boxes: np.ndarray, obj_boxes: np.ndarray, grid: int = MASK_GR
     return (cover[:, 1, :, None] * cover[:, 0, None, :]).reshape(len(obj), grid * grid)
 
 
+def object_nodes(table: NodeTable, track_index: int, frames: np.ndarray, on_canvas: np.ndarray,
+                 ped_motion: np.ndarray, width: int, height: int, max_objects: int) -> dict[str, np.ndarray]:
+    """Object node arrays of the boxes `(L, 4)` (joint canvas, float64) at `frames` (L,) of one person
+    (`track_index` in `table`, so its own boxes are left out) whose own box motion is `ped_motion`
+    (L, 3): `object_offsets` (L+1,), `object_features` (M, Do), `object_spatial` (M, 8), `object_class` (M,)."""
+    box_index, row = select_objects(table, track_index, frames, on_canvas, max_objects)  # (M,), (M,)
+    ped_boxes = on_canvas[box_index]  # (M, 4)
+    obj_boxes = table.boxes[row]  # (M, 4)
+    scale = np.array([width, height, width, height], dtype=np.float64)
+    motion = table.motion[row]
+    object_features = np.concatenate(
+        [obj_boxes / scale, motion, motion - ped_motion[box_index], union_mask(ped_boxes, obj_boxes)], axis=1
+    ).astype(np.float32)  # (M, Do)
+    offsets = np.zeros(len(frames) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(box_index, minlength=len(frames)), out=offsets[1:])
+    return {
+        "object_offsets": offsets,
+        "object_features": object_features.reshape(-1, len(OBJECT_FIELDS)),
+        "object_spatial": spatial_vector(ped_boxes, obj_boxes, width, height).reshape(-1, 8),
+        "object_class": table.object_class[row].astype(np.int16),
+    }
+
+
 def extract_track(video: Video, track_index: int, table: NodeTable, max_objects: int) -> dict[str, Any]:
     """Arrays of one person track as docs/cache.md lays them out (labels included as targets).
 
@@ -396,24 +427,12 @@ def extract_track(video: Video, track_index: int, table: NodeTable, max_objects:
     boxes = np.asarray(track.boxes, dtype=np.float32).reshape(-1, 4)  # (L, 4)
     pedestrian = pedestrian_features(frames, boxes, track.occlusion, video.width, video.height, video.fps)
     on_canvas = canvas_boxes(boxes, canvas_x_offset(track, video))  # (L, 4) float64
-    box_index, row = select_objects(table, track_index, frames, on_canvas, max_objects)  # (M,), (M,)
-    ped_boxes = on_canvas[box_index]  # (M, 4)
-    obj_boxes = table.boxes[row]  # (M, 4)
-    scale = np.array([video.width, video.height, video.width, video.height], dtype=np.float64)
-    ped_motion = box_motion(frames, boxes, LONG_LAG_FRAMES, video.fps, video.width, video.height)[box_index]
-    object_features = np.concatenate(
-        [obj_boxes / scale, table.motion[row], table.motion[row] - ped_motion, union_mask(ped_boxes, obj_boxes)], axis=1
-    ).astype(np.float32)  # (M, Do)
-    offsets = np.zeros(len(frames) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(box_index, minlength=len(frames)), out=offsets[1:])
+    ped_motion = box_motion(frames, boxes, LONG_LAG_FRAMES, video.fps, video.width, video.height)  # (L, 3)
     return {
         "frames": frames,
         "boxes": boxes,
         "pedestrian": pedestrian,
-        "object_offsets": offsets,
-        "object_features": object_features.reshape(-1, len(OBJECT_FIELDS)),
-        "object_spatial": spatial_vector(ped_boxes, obj_boxes, video.width, video.height).reshape(-1, 8),
-        "object_class": table.object_class[row].astype(np.int16),
+        **object_nodes(table, track_index, frames, on_canvas, ped_motion, video.width, video.height, max_objects),
         "labels": {name: np.asarray(values, dtype=np.int8) for name, values in track.behaviour.items()},
     }
 
