@@ -1,5 +1,20 @@
-"""stipgraph: pedestrian crossing-intent prediction with spatiotemporal graphs."""
+"""stipgraph: pedestrian crossing-intent prediction with spatiotemporal graphs.
+
+`import stipgraph` loads nothing heavy; `stipgraph.OnlinePredictor` (and `Pedestrian`, `FrameObject`,
+`Prediction`) import `stipgraph.online`, and with it torch, on first use.
+"""
+
+from typing import Any
 
 from stipgraph.version import __version__
 
-__all__ = ["__version__"]
+ONLINE_NAMES = ("OnlinePredictor", "Pedestrian", "FrameObject", "Prediction")
+__all__ = ["__version__", *ONLINE_NAMES]
+
+
+def __getattr__(name: str) -> Any:
+    if name in ONLINE_NAMES:
+        import stipgraph.online
+
+        return getattr(stipgraph.online, name)
+    raise AttributeError(f"module 'stipgraph' has no attribute {name!r}")

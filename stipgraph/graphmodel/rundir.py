@@ -224,6 +224,7 @@ class LoadedRun:
     predict: Predictor
     weights_file: Path
     epoch: int | None
+    network: torch.nn.Module | None = None  # a neural run's network, in eval mode (None: a classical run)
 
     def fingerprint(self) -> str:
         """SHA-256 of the weights file: ties calibration.json to the model it was fitted for."""
@@ -256,6 +257,6 @@ def load_run(checkpoint: Path, device: str = "cpu", batch_size: int = 256) -> Lo
         state, path = read_checkpoint(run_dir, run_config)
         model = load_network(spec, state, path).to(device)
         return LoadedRun(run_dir, run_config, spec, train, horizon, network_predictor(spec, model, batch_size),
-                         path, int(state["epoch"]))
+                         path, int(state["epoch"]), model)
     fitted, path = load_estimator(run_dir, run_config)
     return LoadedRun(run_dir, run_config, spec, train, horizon, estimator_predictor(fitted), path, None)

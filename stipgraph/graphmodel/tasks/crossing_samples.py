@@ -157,6 +157,32 @@ class TrackStore:
             self._cache = None
 
 
+class MemoryStore:
+    """Tracks held in memory by (video, track), with the `TrackStore` calls a `SampleSet` makes."""
+
+    streaming = False
+
+    def __init__(self, tracks: dict[tuple[str, str], TrackSamples]):
+        self._tracks = dict(tracks)
+        self.keys = list(self._tracks)
+        self.loads = 0
+
+    def get(self, key: tuple[str, str]) -> TrackSamples:
+        return self._tracks[key]
+
+    def scan(self) -> Iterator[TrackSamples]:
+        yield from self._tracks.values()
+
+    @property
+    def held_bytes(self) -> int:
+        return sum(_track_nbytes(t) for t in self._tracks.values())
+
+    peak_bytes = held_bytes
+
+    def close(self) -> None:
+        """Nothing to close: no cache handle is held."""
+
+
 RESIDENT_MB = 1024.0
 """Default memory budget for track arrays: a split whose tracks fit is held whole; a larger one
 streams from the cache through a bounded least-recently-used store (`SampleSet`)."""
@@ -211,6 +237,29 @@ class SampleSet:
             largest = max((track.max_objects for track in tracks), default=0)
             self._stats = {name: mean_std([getattr(t, name) for t in tracks], dims[name]) for name in STAT_GROUPS}
         self.max_objects = max(largest, 1) if max_objects is None else max(max_objects, largest, 1)
+
+    @classmethod
+    def from_tracks(cls, tracks: Sequence[TrackSamples], protocol: str, dims: dict[str, int], max_objects: int,
+                    n_object_classes: int = 0) -> SampleSet:
+        """One window over every row of each of `tracks` (in memory; no cache), named ("", "0"), ("", "1"), ...:
+        what a run's predictor scores for tracks assembled elsewhere (the online predictor's window
+        buffer). The tracks must be equally long; nothing is known of their future (no targets)."""
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, not {protocol!r}")
+        lengths = {len(track.pedestrian) for track in tracks}
+        if len(lengths) > 1 or 0 in lengths:
+            raise ValueError(f"tracks must be non-empty and equally long, got lengths {sorted(lengths)}")
+        samples = cls.__new__(cls)
+        samples.protocol = protocol
+        keys = [("", str(index)) for index in range(len(tracks))]
+        length = lengths.pop() if lengths else 0
+        samples.windows = [Window(video, track, 0, length, 0, -1, False) for video, track in keys]
+        samples.store = MemoryStore(dict(zip(keys, tracks)))
+        samples.n_object_classes = int(n_object_classes)
+        samples.dims = dict(dims)
+        samples._stats = {}
+        samples.max_objects = max(int(max_objects), max((t.max_objects for t in tracks), default=0), 1)
+        return samples
 
     @property
     def streaming(self) -> bool:

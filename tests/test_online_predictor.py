@@ -1,0 +1,170 @@
+"""The online predictor against offline `eval`: fed the real JAAD val annotations frame by frame, it gives
+at each window's last observed frame the probabilities `eval` scores for that window (within 1e-5), for the
+recurrent graph model (its online step) and a model scored through the window buffer; tracks start, carry
+on across gaps within the patience, and are dropped after it; calibration and refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import stipgraph
+from stipgraph.cache.reader import open_cache
+from stipgraph.datasets import jaad
+from stipgraph.errors import InputError
+from stipgraph.graphmodel import rundir, train
+from stipgraph.graphmodel.calibrate import apply_temperature
+from stipgraph.graphmodel.options import train_config
+from stipgraph.online import OnlinePredictor, Pedestrian
+
+torch.set_num_threads(1)
+OBS, HORIZON = 10, 6
+FOREVER = 10**6
+
+
+def train_run(cache, out, **settings):
+    train.run(train_config(cache=cache, out=out, obs_frames=OBS, horizon_frames=HORIZON, epochs=1, batch_size=32,
+                           hidden_size=16, edge_dim=8, num_threads=1, progress=False, **settings))
+    return out
+
+
+@pytest.fixture(scope="module")
+def graph_run(tiny_cache, tmp_path_factory):
+    return train_run(tiny_cache, tmp_path_factory.mktemp("graph"))
+
+
+def eval_probabilities(run_dir, cache_path, split="val"):
+    """(video, track, last observed row) -> the probabilities `eval` scores for that window."""
+    loaded = rundir.load_run(run_dir)
+    with open_cache(cache_path) as cache:
+        samples = loaded.spec.task.sample_set(cache, split, loaded.train)
+        logits = loaded.predict(samples, loaded.horizon)["future_logits"]
+    return {(w.video, w.track, w.stop - 1): apply_temperature(row, 1.0) for w, row in zip(samples.windows, logits)}
+
+
+def frame_inputs(video, frame):
+    """Every person box of one frame in reader order, as a tracker would report them."""
+    pedestrians = []
+    for track in video.tracks:
+        hits = np.flatnonzero(track.frames == frame)
+        if len(hits):
+            row = int(hits[0])
+            pedestrians.append(Pedestrian(track.track_id, track.boxes[row].tolist(), int(track.occlusion[row])))
+    context = {name: values[frame] for name, values in video.context.items()}
+    return pedestrians, context
+
+
+def stream_video(predictor, video):
+    """(track, row) -> Prediction over every frame of a video."""
+    predictor.reset(video.scene)
+    found = {}
+    for frame in range(video.n_frames):
+        pedestrians, context = frame_inputs(video, frame)
+        for track_id, forecast in predictor.update(frame, pedestrians, context=context).items():
+            found[(track_id, forecast.rows - 1)] = forecast
+    return found
+
+
+def compare_with_eval(run_dir, cache_path, root, videos, **options):
+    expected = eval_probabilities(run_dir, cache_path)
+    assert expected
+    worst, compared = 0.0, 0
+    for video_id in videos:
+        video = jaad.read_video(root, video_id)
+        predictor = OnlinePredictor.load(run_dir, video.width, video.height, patience=FOREVER, **options)
+        found = stream_video(predictor, video)
+        for (v, track, row), probabilities in expected.items():
+            if v != video_id:
+                continue
+            forecast = found[(track, row)]
+            assert forecast.complete
+            worst = max(worst, float(np.abs(forecast.probabilities - probabilities).max()))
+            compared += 1
+    assert compared == len(expected)
+    return worst, predictor
+
+
+def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root):
+    from conftest import SMALL_VAL
+
+    worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, SMALL_VAL)
+    assert predictor.recurrent
+    assert worst < 1e-5, worst
+
+
+def test_window_buffer_model_online_equals_eval(tiny_cache, small_jaad_root, tmp_path):
+    from conftest import SMALL_VAL
+
+    run_dir = train_run(tiny_cache, tmp_path / "cnn", model="cnn1d")
+    worst, predictor = compare_with_eval(run_dir, tiny_cache, small_jaad_root, SMALL_VAL)
+    assert not predictor.recurrent
+    assert worst < 1e-5, worst
+
+
+def test_partial_windows_then_complete_and_stride(graph_run, small_jaad_root):
+    video = jaad.read_video(small_jaad_root, "video_0073")
+    found = stream_video(OnlinePredictor.load(graph_run, video.width, video.height, patience=FOREVER), video)
+    strided = stream_video(OnlinePredictor.load(graph_run, video.width, video.height, patience=FOREVER, stride=3),
+                           video)
+    for (track, row), forecast in found.items():
+        assert forecast.complete == (row >= OBS - 1)
+        assert forecast.probabilities.shape == (HORIZON,) and np.all((forecast.probabilities > 0)
+                                                                     & (forecast.probabilities < 1))
+        assert strided[(track, row)].complete == (row >= OBS - 1 and (row - OBS + 1) % 3 == 0)
+        if strided[(track, row)].complete or row < 3:  # the same window read both ways
+            assert np.abs(strided[(track, row)].probabilities - forecast.probabilities).max() < 1e-5
+
+
+def test_tracks_start_carry_on_within_patience_and_are_dropped(graph_run):
+    predictor = OnlinePredictor.load(graph_run, 1920, 1080, patience=2)
+    box = [100.0, 200.0, 150.0, 320.0]
+    assert predictor.update(0, [Pedestrian("a", box)])["a"].rows == 1
+    assert predictor.update(1, [Pedestrian("a", box), Pedestrian("b", box)])["b"].rows == 1
+    assert predictor.update(3, [Pedestrian("b", box)])["b"].rows == 2  # a unseen for 2 frames: kept
+    assert set(predictor.tracks) == {"a", "b"}
+    assert predictor.update(4, [Pedestrian("a", box)])["a"].rows == 3  # within the patience: carries on
+    assert predictor.update(7, [Pedestrian("a", box)])["a"].rows == 4  # unseen for 2 frames: carries on
+    assert set(predictor.tracks) == {"a"}  # b unseen for 4 frames: dropped
+    assert predictor.update(8, [Pedestrian("b", box)])["b"].rows == 1  # starts again
+    assert predictor.update(11, [Pedestrian("a", box)])["a"].rows == 1  # unseen for 3 frames: a new track
+    assert predictor.update(12, []) == {}
+    predictor.reset()
+    assert predictor.tracks == {} and predictor.update(0, [Pedestrian("a", box)])["a"].rows == 1
+
+
+def test_calibrated_probabilities_use_the_run_temperature(graph_run):
+    temperature = json.loads((graph_run / "calibration.json").read_text())["temperature"]
+    box = [100.0, 200.0, 150.0, 320.0]
+    plain = OnlinePredictor.load(graph_run, 1920, 1080).update(0, [Pedestrian("a", box)])["a"]
+    calibrated = OnlinePredictor.load(graph_run, 1920, 1080, calibrated=True).update(0, [Pedestrian("a", box)])["a"]
+    assert np.allclose(calibrated.logits, plain.logits)
+    assert np.allclose(calibrated.probabilities, 1 / (1 + np.exp(-plain.logits / temperature)))
+
+
+def test_refusals(graph_run, tmp_path):
+    predictor = OnlinePredictor.load(graph_run, 1920, 1080)
+    box = [100.0, 200.0, 150.0, 320.0]
+    predictor.update(5, [Pedestrian("a", box)])
+    with pytest.raises(InputError, match="frame 5 does not come after frame 5"):
+        predictor.update(5, [Pedestrian("a", box)])
+    with pytest.raises(InputError, match="frame 6 pedestrian 'a'.*occurs twice"):
+        predictor.update(6, [Pedestrian("a", box), Pedestrian("a", box)])
+    with pytest.raises(InputError, match="x2 < x1"):
+        predictor.update(7, [Pedestrian("a", [10, 10, 5, 20])])
+    with pytest.raises(InputError, match="traffic_light is 'purple'"):
+        predictor.update(8, [Pedestrian("a", box)], context={"traffic_light": "purple"})
+    with pytest.raises(InputError, match="horizon 7 frames"):
+        OnlinePredictor.load(graph_run, 1920, 1080, horizon=7)
+    with pytest.raises(InputError, match="stride must be in 1..10"):
+        OnlinePredictor.load(graph_run, 1920, 1080, stride=11)
+    with pytest.raises(InputError, match="config.json"):
+        OnlinePredictor.load(tmp_path, 1920, 1080)
+
+
+def test_top_level_names_import_lazily():
+    assert stipgraph.OnlinePredictor is OnlinePredictor and stipgraph.Pedestrian is Pedestrian
+    with pytest.raises(AttributeError):
+        stipgraph.NoSuchThing
