@@ -9,7 +9,7 @@ from typing import Any
 from stipgraph.version import __version__
 
 ONLINE_NAMES = ("OnlinePredictor", "Pedestrian", "FrameObject", "Prediction")
-__all__ = ["__version__", *ONLINE_NAMES]
+__all__ = ["FrameObject", "OnlinePredictor", "Pedestrian", "Prediction", "__version__"]
 
 
 def __getattr__(name: str) -> Any:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import click
 
 from stipgraph import __version__
-from stipgraph.commands import stage_one, stage_two
+from stipgraph.commands import app, stage_one, stage_two
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -17,12 +17,14 @@ def main(debug: bool) -> None:
 
     Stage one (`features`) reads a dataset once and writes a feature cache; stage two
     (`train`, `eval`) works on that cache alone. `demo` runs both on the bundled copy of
-    the real JAAD annotations.
+    the real JAAD annotations. `predict` renders a run's forecasts over a video; `export`
+    writes its online step as TorchScript or ONNX.
     """
 
 
 for command in (stage_one.features, stage_two.train, stage_two.evaluate, stage_two.ensemble, stage_one.pretrain,
-                stage_one.check_cache_command, stage_one.merge_cache_command, stage_one.synth, stage_two.demo):
+                stage_one.check_cache_command, stage_one.merge_cache_command, stage_one.synth, stage_two.demo,
+                app.predict, app.export_command):
     main.add_command(command)
 
 

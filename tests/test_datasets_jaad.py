@@ -480,3 +480,19 @@ def test_arrays_stay_aligned_after_clipping_and_sorting(tmp_path: Path) -> None:
     assert beh.behaviour["look"].tolist() == [1, 1, 0, 1]  # frame 5 came first in the file
     assert beh.boxes[:, 0].tolist() == [10, 10, 10, 0] and video.clipped_boxes == 1
     assert np.all(beh.boxes[:, 2] >= beh.boxes[:, 0])
+
+
+def test_one_annotation_file_alone_has_the_tracks_and_an_unknown_context(jaad_root: Path, tmp_path: Path) -> None:
+    full = jaad.read_video(jaad_root, "video_0012")
+    alone = shutil.copyfile(jaad.annotation_path(jaad_root, "annotations", "video_0012"), tmp_path / "my_clip.xml")
+    video = jaad.read_annotation_file(alone)
+    assert (video.video_id, video.n_frames, video.width, video.height) == ("my_clip", full.n_frames, full.width,
+                                                                            full.height)
+    assert [t.track_id for t in video.tracks] == [t.track_id for t in full.tracks]
+    for mine, theirs in zip(video.tracks, full.tracks):
+        assert np.array_equal(mine.boxes, theirs.boxes) and np.array_equal(mine.frames, theirs.frames)
+    assert set(video.context) == set(full.context)
+    assert all(not values.any() for values in video.context.values())
+    assert video.scene["road_type"] == -1
+    with pytest.raises(InputError, match="missing"):
+        jaad.read_annotation_file(tmp_path / "none.xml")

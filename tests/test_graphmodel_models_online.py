@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from support.model_inputs import build_model, random_model_inputs, small_model_config
 
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
-from support.model_inputs import build_model, random_model_inputs, small_model_config
 
 torch.set_num_threads(1)
 ROWS, OBS = 13, 5

@@ -10,62 +10,20 @@ import json
 import numpy as np
 import pytest
 import torch
+from support.online_runs import HORIZON, OBS, eval_probabilities, stream_video, train_run
 
 import stipgraph
-from stipgraph.cache.reader import open_cache
 from stipgraph.datasets import jaad
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import rundir, train
-from stipgraph.graphmodel.calibrate import apply_temperature
-from stipgraph.graphmodel.options import train_config
 from stipgraph.online import OnlinePredictor, Pedestrian
 
 torch.set_num_threads(1)
-OBS, HORIZON = 10, 6
 FOREVER = 10**6
-
-
-def train_run(cache, out, **settings):
-    train.run(train_config(cache=cache, out=out, obs_frames=OBS, horizon_frames=HORIZON, epochs=1, batch_size=32,
-                           hidden_size=16, edge_dim=8, num_threads=1, progress=False, **settings))
-    return out
 
 
 @pytest.fixture(scope="module")
 def graph_run(tiny_cache, tmp_path_factory):
     return train_run(tiny_cache, tmp_path_factory.mktemp("graph"))
-
-
-def eval_probabilities(run_dir, cache_path, split="val"):
-    """(video, track, last observed row) -> the probabilities `eval` scores for that window."""
-    loaded = rundir.load_run(run_dir)
-    with open_cache(cache_path) as cache:
-        samples = loaded.spec.task.sample_set(cache, split, loaded.train)
-        logits = loaded.predict(samples, loaded.horizon)["future_logits"]
-    return {(w.video, w.track, w.stop - 1): apply_temperature(row, 1.0) for w, row in zip(samples.windows, logits)}
-
-
-def frame_inputs(video, frame):
-    """Every person box of one frame in reader order, as a tracker would report them."""
-    pedestrians = []
-    for track in video.tracks:
-        hits = np.flatnonzero(track.frames == frame)
-        if len(hits):
-            row = int(hits[0])
-            pedestrians.append(Pedestrian(track.track_id, track.boxes[row].tolist(), int(track.occlusion[row])))
-    context = {name: values[frame] for name, values in video.context.items()}
-    return pedestrians, context
-
-
-def stream_video(predictor, video):
-    """(track, row) -> Prediction over every frame of a video."""
-    predictor.reset(video.scene)
-    found = {}
-    for frame in range(video.n_frames):
-        pedestrians, context = frame_inputs(video, frame)
-        for track_id, forecast in predictor.update(frame, pedestrians, context=context).items():
-            found[(track_id, forecast.rows - 1)] = forecast
-    return found
 
 
 def compare_with_eval(run_dir, cache_path, root, videos, **options):
@@ -87,19 +45,19 @@ def compare_with_eval(run_dir, cache_path, root, videos, **options):
     return worst, predictor
 
 
-def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root):
-    from conftest import SMALL_VAL
+def val_videos(root):
+    return sorted(video for video, split in jaad.read_splits(root).items() if split == "val")
 
-    worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, SMALL_VAL)
+
+def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root):
+    worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, val_videos(small_jaad_root))
     assert predictor.recurrent
     assert worst < 1e-5, worst
 
 
 def test_window_buffer_model_online_equals_eval(tiny_cache, small_jaad_root, tmp_path):
-    from conftest import SMALL_VAL
-
     run_dir = train_run(tiny_cache, tmp_path / "cnn", model="cnn1d")
-    worst, predictor = compare_with_eval(run_dir, tiny_cache, small_jaad_root, SMALL_VAL)
+    worst, predictor = compare_with_eval(run_dir, tiny_cache, small_jaad_root, val_videos(small_jaad_root))
     assert not predictor.recurrent
     assert worst < 1e-5, worst
 
@@ -166,5 +124,5 @@ def test_refusals(graph_run, tmp_path):
 
 def test_top_level_names_import_lazily():
     assert stipgraph.OnlinePredictor is OnlinePredictor and stipgraph.Pedestrian is Pedestrian
-    with pytest.raises(AttributeError):
-        stipgraph.NoSuchThing
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchThing'"):
+        getattr(stipgraph, "NoSuchThing")

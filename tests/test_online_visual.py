@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from support.online_runs import eval_probabilities, frame_inputs
 
 from stipgraph.cli import main
 from stipgraph.datasets import jaad, synth
@@ -16,7 +17,6 @@ from stipgraph.extract.video import iter_frames
 from stipgraph.graphmodel import train
 from stipgraph.graphmodel.options import train_config
 from stipgraph.online import OnlinePredictor
-from test_online_predictor import eval_probabilities, frame_inputs
 
 torch.set_num_threads(1)
 FRAMES, WIDTH, HEIGHT, SIZE, MAX_OBJECTS, OBS, HORIZON = 24, 160, 96, 64, 2, 6, 3
@@ -61,7 +61,7 @@ def test_visual_online_equals_eval(visual_run):
 
 
 def test_visual_mode_needs_the_image_and_the_cache(visual_run, tmp_path):
-    root, cache, run_dir = visual_run
+    root, _, run_dir = visual_run
     predictor = OnlinePredictor.load(run_dir, WIDTH, HEIGHT)
     video = jaad.read_video(root, jaad.list_videos(root)[0])
     pedestrians, _ = frame_inputs(video, 0)

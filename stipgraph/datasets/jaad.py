@@ -298,13 +298,19 @@ def _read_attributes(root: Path, video_id: str, n_frames: int) -> dict[str, dict
     return result
 
 
+def _unknown_context(n_frames: int) -> dict[str, np.ndarray]:
+    """The per-frame context arrays of frames without traffic or vehicle annotation: zeros, known flags 0."""
+    context = {name: np.zeros(n_frames, dtype=np.int8) for name in _manifest()["binary_traffic_flags"]}
+    for name in ("traffic_light", "vehicle_action", "traffic_known", "vehicle_known"):
+        context[name] = np.zeros(n_frames, dtype=np.int8)
+    return context
+
+
 def _read_context(root: Path, video_id: str, n_frames: int) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """Per-frame traffic and ego-vehicle arrays, and the road type; frames must lie in the main file's size."""
     source = annotation_path(root, "annotations", video_id)
     manifest = _manifest()
-    context = {name: np.zeros(n_frames, dtype=np.int8) for name in manifest["binary_traffic_flags"]}
-    context["traffic_light"] = np.zeros(n_frames, dtype=np.int8)
-    context["vehicle_action"] = np.zeros(n_frames, dtype=np.int8)
+    context = _unknown_context(n_frames)
     seen_traffic = np.zeros(n_frames, dtype=bool)
     seen_vehicle = np.zeros(n_frames, dtype=bool)
 
@@ -339,10 +345,19 @@ def _read_context(root: Path, video_id: str, n_frames: int) -> tuple[dict[str, n
     return context, scene
 
 
-def read_video(root: Path, video_id: str) -> Video:
-    """Read every annotation file of one video into a `Video` record."""
-    root = Path(root)
-    path = annotation_path(root, "annotations", video_id)
+def read_annotation_file(path: Path) -> Video:
+    """One JAAD annotation XML on its own (a clip of one's own, in the format of JAAD's `annotations/`) as a
+    `Video` named after the file: its tracks, without attribute, traffic or vehicle files, so every
+    frame's context is unknown (zeros, known flags 0) and the road type too."""
+    path = Path(path)
+    tracks, n_frames, width, height, scene, clipped = _read_tracks(path)
+    return Video(video_id=path.stem, n_frames=n_frames, width=width, height=height, fps=float(_manifest()["fps"]),
+                 tracks=tracks, context=_unknown_context(n_frames), scene={**scene, "road_type": -1},
+                 clipped_boxes=clipped)
+
+
+def _read_tracks(path: Path) -> tuple[list[Track], int, int, int, dict[str, int], int]:
+    """The tracks of a main annotation file, its size, video attributes and clipped box count."""
     annotations = _parse(path, "annotations")
     n_frames, width, height, scene = _task(annotations, path)
     tracks: list[Track] = []
@@ -357,6 +372,14 @@ def read_video(root: Path, video_id: str) -> Video:
             raise InputError(f"track id {track.track_id!r} occurs twice", path, f"track {index}")
         seen.add(track.track_id)
         tracks.append(track)
+    return tracks, n_frames, width, height, scene, clipped
+
+
+def read_video(root: Path, video_id: str) -> Video:
+    """Read every annotation file of one video into a `Video` record."""
+    root = Path(root)
+    path = annotation_path(root, "annotations", video_id)
+    tracks, n_frames, width, height, scene, clipped = _read_tracks(path)
     attributes = _read_attributes(root, video_id, n_frames)
     for track in tracks:
         if track.kind == "beh":

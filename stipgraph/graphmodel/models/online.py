@@ -217,7 +217,6 @@ class OnlineGraphStep(nn.Module):
             pedestrian_state = new["pedestrian_gru"]  # (P, C, H)
         else:
             pedestrian_state = pedestrian.expand(-1, self.chains, -1)
-        batch = pedestrian_state.shape[0]
         if model.uses_context:
             context_input = model.embed_context(model._standardise("context", named["context"]))  # (P, H)
         object_state = mask = mask_f = std_spatial = None
@@ -255,7 +254,7 @@ class OnlineGraphStep(nn.Module):
         new["aggregate_gru"] = aggregated
         next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
 
-        last = aggregated[torch.arange(batch, device=row.device), read]  # (P, H): the oldest chain
+        last = aggregated.gather(1, read.view(-1, 1, 1).expand(-1, 1, self.hidden)).squeeze(1)  # (P, H): oldest chain
         seed = last.unsqueeze(1).expand(-1, config.horizon_frames, -1).contiguous()  # (P, K, H)
         future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
         if config.future_head == "switching":

@@ -1,0 +1,116 @@
+"""A trained run folder -> its online step (one frame of P pedestrians and their recurrent states in, K future
+crossing logits and the next states out) as a TorchScript or ONNX file, and beside it `<stem>.example.npz`:
+named example inputs and PyTorch's outputs for them, keyed by the file's input and output names.
+
+The step is `graphmodel.models.online.OnlineGraphStep`; its inputs are the frame tensors the model
+reads (pedestrian (P, Dp), context (P, Dc), objects (P, N, Do), spatial (P, N, 8), object_mask
+(P, N) bool, context_spatial (P, 8), object_class (P, N) int64, as the model uses them), `row` (P,)
+int64 (the pedestrian's row: 0 at its first frame), `state` (P, C, G, H) float32 and, with box
+motion, `box_history` (P, 15, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
+`next_state` (and `next_box_history`). P may be any number; N is the run's object slots.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stipgraph.errors import InputError
+from stipgraph.graphmodel import rundir
+from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
+from stipgraph.io import atomic_path, write_atomic
+
+FORMATS = ("torchscript", "onnx")
+EXAMPLE_PEDESTRIANS = 3
+ONNX_OPSET = 18
+
+
+def example_path(out: Path) -> Path:
+    """`M.onnx` -> `M.example.npz` beside it."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.example.npz")
+
+
+def online_step(checkpoint: Path, stride: int = 1) -> tuple[OnlineGraphStep, rundir.LoadedRun]:
+    """The online step of a run folder's network; a run without one is an InputError."""
+    run = rundir.load_run(Path(checkpoint))
+    if run.network is None or not supports_online_step(run.network):
+        raise InputError(f"only the graph and concat models with temporal GRUs have an online step to export; "
+                         f"this run is {run.spec.name}" + ("" if run.network is None else
+                                                           f" (temporal={run.network.config.temporal})"),
+                         path=run.run_dir)
+    obs = int(run.train.obs_frames)
+    if not 1 <= stride <= obs:
+        raise InputError(f"stride must be in 1..{obs} (the run observes {obs} frames), not {stride}")
+    return OnlineGraphStep(run.network, obs, stride), run
+
+
+def example_inputs(step: OnlineGraphStep, run: rundir.LoadedRun, count: int = EXAMPLE_PEDESTRIANS,
+                   seed: int = 0) -> dict[str, torch.Tensor]:
+    """Seeded example inputs of `count` pedestrians in the layout of `step.input_names` (rows 0, T - 1, ...)."""
+    generator = torch.Generator().manual_seed(seed)
+    cache = run.config["cache"]
+    slots = max(int(run.config.get("max_objects") or 1), 1)
+    classes = max(int(run.config["model"].get("n_object_classes") or 1), 1)
+    values = {
+        "pedestrian": torch.randn(count, int(cache["pedestrian_dim"]), generator=generator),
+        "context": torch.randn(count, int(cache["context_dim"]), generator=generator),
+        "objects": torch.randn(count, slots, int(cache["object_dim"]), generator=generator),
+        "spatial": torch.randn(count, slots, 8, generator=generator) * 0.3,
+        "object_mask": torch.rand(count, slots, generator=generator) > 0.3,
+        "context_spatial": torch.randn(count, 8, generator=generator) * 0.3,
+        "object_class": torch.randint(0, classes, (count, slots), generator=generator),
+        "row": (torch.arange(count) * (step.obs_frames + 3)) % (4 * step.obs_frames),
+        "state": torch.randn(count, step.chains, len(step.grus), step.hidden, generator=generator) * 0.5,
+        "box_history": torch.randn(count, step.history, 8, generator=generator) * 0.3,
+    }
+    return {name: values[name] for name in step.input_names}
+
+
+def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.jit's deprecation notices and tracer remarks on constant shapes
+        traced = torch.jit.trace(step, inputs, check_trace=False)
+    with atomic_path(out) as temporary:
+        traced.save(str(temporary))
+
+
+def _onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
+    missing = [name for name in ("onnx", "onnxscript") if importlib.util.find_spec(name) is None]
+    if missing:
+        raise InputError(f"export --format onnx needs the {' and '.join(missing)} package"
+                         f"{'s' if len(missing) > 1 else ''} (pip install onnx onnxscript, or the dev extras)")
+    pedestrians = torch.export.Dim("pedestrians", min=1)
+    dynamic = tuple({0: pedestrians} for _ in inputs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(step, inputs, dynamo=True, input_names=list(step.input_names),
+                                    output_names=list(step.output_names), dynamic_shapes=(dynamic,),
+                                    opset_version=ONNX_OPSET, verbose=False)
+    with atomic_path(out) as temporary:
+        program.save(str(temporary))
+
+
+def export(checkpoint: Path, format: str, out: Path, stride: int = 1) -> dict[str, Any]:
+    """Write the online step of a run as `format` at `out` and its example beside it; returns what was written."""
+    if format not in FORMATS:
+        raise InputError(f"unknown export format {format!r}; expected one of {', '.join(FORMATS)}")
+    step, run = online_step(checkpoint, stride)
+    named = example_inputs(step, run)
+    inputs = tuple(named.values())
+    with torch.inference_mode():
+        outputs = step(*inputs)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    (_torchscript if format == "torchscript" else _onnx)(step, inputs, out)
+    arrays = {name: value.numpy() for name, value in named.items()}
+    arrays.update({name: value.numpy() for name, value in zip(step.output_names, outputs)})
+    example = example_path(out)
+    write_atomic(example, lambda handle: np.savez(handle, **arrays))
+    return {"file": out, "example": example, "inputs": step.input_names, "outputs": step.output_names,
+            "chains": step.chains, "obs_frames": step.obs_frames, "horizon": run.horizon}

@@ -1,0 +1,53 @@
+"""Helpers of the online tests: tiny crossing runs on a cache, eval's probabilities per window, and the
+annotated boxes of a video fed to an `OnlinePredictor` frame by frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stipgraph.cache.reader import open_cache
+from stipgraph.graphmodel import rundir, train
+from stipgraph.graphmodel.calibrate import apply_temperature
+from stipgraph.graphmodel.options import train_config
+from stipgraph.online import Pedestrian
+
+OBS, HORIZON = 10, 6
+
+
+def train_run(cache, out, obs_frames=OBS, horizon_frames=HORIZON, **settings):
+    """A one-epoch run of hidden size 16 on `cache` (settings: more training or model options)."""
+    train.run(train_config(cache=cache, out=out, obs_frames=obs_frames, horizon_frames=horizon_frames, epochs=1,
+                           batch_size=32, hidden_size=16, edge_dim=8, num_threads=1, progress=False, **settings))
+    return out
+
+
+def eval_probabilities(run_dir, cache_path, split="val"):
+    """(video, track, last observed row) -> the probabilities `eval` scores for that window."""
+    loaded = rundir.load_run(run_dir)
+    with open_cache(cache_path) as cache:
+        samples = loaded.spec.task.sample_set(cache, split, loaded.train)
+        logits = loaded.predict(samples, loaded.horizon)["future_logits"]
+    return {(w.video, w.track, w.stop - 1): apply_temperature(row, 1.0) for w, row in zip(samples.windows, logits)}
+
+
+def frame_inputs(video, frame):
+    """Every person box of one frame in reader order, as a tracker would report them."""
+    pedestrians = []
+    for track in video.tracks:
+        hits = np.flatnonzero(track.frames == frame)
+        if len(hits):
+            row = int(hits[0])
+            pedestrians.append(Pedestrian(track.track_id, track.boxes[row].tolist(), int(track.occlusion[row])))
+    context = {name: values[frame] for name, values in video.context.items()}
+    return pedestrians, context
+
+
+def stream_video(predictor, video):
+    """(track, row) -> Prediction over every frame of a video."""
+    predictor.reset(video.scene)
+    found = {}
+    for frame in range(video.n_frames):
+        pedestrians, context = frame_inputs(video, frame)
+        for track_id, forecast in predictor.update(frame, pedestrians, context=context).items():
+            found[(track_id, forecast.rows - 1)] = forecast
+    return found

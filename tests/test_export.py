@@ -1,0 +1,112 @@
+"""`stipgraph export`: the online step of a graph run as TorchScript and ONNX; both reproduce PyTorch within
+1e-4 on the example written beside the file (keys = the file's input and output names) and on another number
+of pedestrians; one-line refusals (a model without an online step, onnx missing, an unknown format)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from support.online_runs import train_run
+
+from stipgraph.cli import main
+from stipgraph.export import example_inputs, example_path, online_step
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny_cache, tmp_path_factory):
+    """A graph run with box motion (its step carries a box history too) and the switching head."""
+    return train_run(tiny_cache, tmp_path_factory.mktemp("export"), box_motion=True, future_head="switching")
+
+
+def invoke(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def reference(run_dir, count, seed):
+    step, run = online_step(run_dir)
+    inputs = example_inputs(step, run, count, seed)
+    with torch.inference_mode():
+        outputs = step(*inputs.values())
+    return step, inputs, dict(zip(step.output_names, (value.numpy() for value in outputs)))
+
+
+def assert_close(found: dict, expected: dict) -> None:
+    for name, value in expected.items():
+        assert np.asarray(found[name]).shape == value.shape, name
+        if value.dtype == bool:
+            assert np.array_equal(found[name], value), name
+        else:
+            assert np.abs(np.asarray(found[name], np.float64) - value).max() < 1e-4, name
+
+
+def test_torchscript_reproduces_pytorch(run_dir, tmp_path):
+    out = tmp_path / "step.pt"
+    result = invoke("export", "--checkpoint", run_dir, "--format", "torchscript", "--out", out)
+    assert result.exit_code == 0, (result.output, result.exception)
+    step, _, _ = reference(run_dir, 1, 0)
+    example = dict(np.load(example_path(out)))
+    assert set(example) == set(step.input_names) | set(step.output_names)
+    assert "box_history" in example and example["state"].shape[1] == step.chains
+    module = torch.jit.load(str(out))
+    with torch.inference_mode():
+        found = module(*[torch.from_numpy(example[name]) for name in step.input_names])
+    assert_close(dict(zip(step.output_names, (v.numpy() for v in found))),
+                 {name: example[name] for name in step.output_names})
+    _, inputs, expected = reference(run_dir, 5, 1)
+    with torch.inference_mode():
+        found = module(*inputs.values())
+    assert_close(dict(zip(step.output_names, (v.numpy() for v in found))), expected)
+
+
+def test_onnx_reproduces_pytorch(run_dir, tmp_path):
+    import onnxruntime
+
+    out = tmp_path / "M.onnx"
+    result = invoke("export", "--checkpoint", run_dir, "--format", "onnx", "--out", out)
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert (tmp_path / "M.example.npz").exists()
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    inputs = [item.name for item in session.get_inputs()]
+    outputs = [item.name for item in session.get_outputs()]
+    example = dict(np.load(tmp_path / "M.example.npz"))
+    assert set(example) == set(inputs) | set(outputs)
+    found = session.run(outputs, {name: example[name] for name in inputs})
+    assert_close(dict(zip(outputs, found)), {name: example[name] for name in outputs})
+    _, named, expected = reference(run_dir, 5, 1)
+    found = session.run(outputs, {name: value.numpy() for name, value in named.items()})
+    assert_close(dict(zip(outputs, found)), expected)
+
+
+def one_line_failure(result, needle):
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and needle in lines[0], result.stderr
+
+
+def test_refusals(run_dir, tiny_cache, tmp_path, monkeypatch):
+    cnn = train_run(tiny_cache, tmp_path / "cnn", model="cnn1d")
+    one_line_failure(invoke("export", "--checkpoint", cnn, "--format", "torchscript", "--out", tmp_path / "c.pt"),
+                     "online step")
+    one_line_failure(invoke("export", "--checkpoint", run_dir, "--format", "torchscript", "--out", tmp_path / "s.pt",
+                            "--stride", 11), "stride")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnx" else real(name, *a))
+    one_line_failure(invoke("export", "--checkpoint", run_dir, "--format", "onnx", "--out", tmp_path / "m.onnx"),
+                     "needs the onnx package")
+    assert not (tmp_path / "m.onnx").exists() and not (tmp_path / "c.pt").exists()
+
+
+def test_the_package_imports_without_onnx():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfor name in ('onnx', 'onnxruntime', 'onnxscript'):\n    sys.modules[name] = None\n"
+            "import stipgraph.export, stipgraph.online, stipgraph.cli\nprint('ok')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
