@@ -52,24 +52,8 @@ def online_step(checkpoint: Path, stride: int = 1) -> tuple[OnlineGraphStep, run
 
 def example_inputs(step: OnlineGraphStep, run: rundir.LoadedRun, count: int = EXAMPLE_PEDESTRIANS,
                    seed: int = 0) -> dict[str, torch.Tensor]:
-    """Seeded example inputs of `count` pedestrians in the layout of `step.input_names` (rows 0, T - 1, ...)."""
-    generator = torch.Generator().manual_seed(seed)
-    cache = run.config["cache"]
-    slots = max(int(run.config.get("max_objects") or 1), 1)
-    classes = max(int(run.config["model"].get("n_object_classes") or 1), 1)
-    values = {
-        "pedestrian": torch.randn(count, int(cache["pedestrian_dim"]), generator=generator),
-        "context": torch.randn(count, int(cache["context_dim"]), generator=generator),
-        "objects": torch.randn(count, slots, int(cache["object_dim"]), generator=generator),
-        "spatial": torch.randn(count, slots, 8, generator=generator) * 0.3,
-        "object_mask": torch.rand(count, slots, generator=generator) > 0.3,
-        "context_spatial": torch.randn(count, 8, generator=generator) * 0.3,
-        "object_class": torch.randint(0, classes, (count, slots), generator=generator),
-        "row": (torch.arange(count) * (step.obs_frames + 3)) % (4 * step.obs_frames),
-        "state": torch.randn(count, step.chains, len(step.grus), step.hidden, generator=generator) * 0.5,
-        "box_history": torch.randn(count, step.history, 8, generator=generator) * 0.3,
-    }
-    return {name: values[name] for name in step.input_names}
+    """Seeded example inputs of `count` pedestrians with the run's object slots, in `step.input_names` order."""
+    return step.example_inputs(count, max(int(run.config.get("max_objects") or 1), 1), seed)
 
 
 def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:

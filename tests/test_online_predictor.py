@@ -49,8 +49,10 @@ def val_videos(root):
     return sorted(video for video, split in jaad.read_splits(root).items() if split == "val")
 
 
-def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root):
-    worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, val_videos(small_jaad_root))
+@pytest.mark.parametrize("torchscript", [False, True], ids=["eager", "torchscript"])
+def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root, torchscript):
+    worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, val_videos(small_jaad_root),
+                                         torchscript=torchscript)
     assert predictor.recurrent
     assert worst < 1e-5, worst
 

@@ -51,14 +51,15 @@ class OnlinePredictor:
     frames strictly increasing; `reset` starts the next video. Before a track has T rows the
     forecast reads every row seen so far (`Prediction.complete` False); from its T-th row on,
     exactly the window `eval` scores. With `stride` s > 1 (recurrent models), a pedestrian
-    carries ceil(T / s) chains instead of T, s times less work, and the forecast between two
+    carries ceil(T / s) chains instead of T, less work per frame, and the forecast between two
     complete windows reads the last T - s + 1 to T rows. `calibrated` applies the run's
-    temperature (its calibration.json, fitted on val for the weights the run holds).
+    temperature (its calibration.json, fitted on val for the weights the run holds); `torchscript`
+    runs the recurrent step traced and frozen (less Python per frame, the same numbers).
     """
 
     def __init__(self, run: rundir.LoadedRun, features: Any, width: int, height: int, *,
                  patience: int = DEFAULT_PATIENCE, stride: int = 1, calibrated: bool = False,
-                 horizon: int | None = None, device: str = "cpu"):
+                 horizon: int | None = None, device: str = "cpu", torchscript: bool = False):
         if run.spec.task_name != "crossing":
             raise InputError(f"the online predictor runs crossing models; {run.spec.name} is of the "
                              f"{run.spec.task_name} task", path=run.run_dir)
@@ -88,6 +89,7 @@ class OnlinePredictor:
         network = run.network
         self.step = OnlineGraphStep(network, self.obs_frames, stride).to(self.device) \
             if network is not None and supports_online_step(network) else None
+        self._run_step = self.step.traced() if self.step is not None and torchscript else self.step
         self.buffer = None if self.step is not None else WindowBuffer(run, self.obs_frames, self.max_objects,
                                                                        width, height)
         self.tracks: dict[str, TrackState] = {}
@@ -101,7 +103,7 @@ class OnlinePredictor:
              scene: Mapping[str, Any] | None = None, patience: int = DEFAULT_PATIENCE, stride: int = 1,
              calibrated: bool = False, horizon: int | None = None, cache: str | Path | None = None,
              encoder: str | Path | None = None, weights: str | Path | None = None,
-             device: str = "cpu") -> OnlinePredictor:
+             device: str = "cpu", torchscript: bool = False) -> OnlinePredictor:
         """A predictor for a run folder (or a file in it), on `width` x `height` images at `fps` (default: the
         training cache's rate). Geometry mode needs nothing else. Visual mode rebuilds the run's two
         encoders from the identities its cache records (`random` seeds and ImageNet weights from
@@ -117,7 +119,7 @@ class OnlinePredictor:
         else:
             features = _visual_features(run, cache, encoder, weights, width, height, fps, max_objects, device)
         predictor = cls(run, features, width, height, patience=patience, stride=stride, calibrated=calibrated,
-                        horizon=horizon, device=device)
+                        horizon=horizon, device=device, torchscript=torchscript)
         predictor.reset(scene)
         return predictor
 
@@ -224,7 +226,7 @@ class OnlinePredictor:
         inputs["state"] = self._states[slots]
         inputs["box_history"] = self._histories[slots]
         with torch.inference_mode():
-            out = self.step(*[inputs[name] for name in self.step.input_names])
+            out = self._run_step(*[inputs[name] for name in self.step.input_names])
         self._states[slots] = out[2]
         if self.step.history:
             self._histories[slots] = out[3]

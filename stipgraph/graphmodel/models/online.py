@@ -24,6 +24,7 @@ are formed. The numbers equal `GraphIntentModel.forward` on the window up to flo
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -114,7 +115,7 @@ def _layer(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor, w
     # small coefficient views made contiguous, so the (P, C, N, H) results get a contiguous, vectorised layout
     diagonal = torch.diagonal(adjacency, dim1=-2, dim2=-1)[:, :, count:].unsqueeze(-1).contiguous()  # (P, C, N, 1)
     to_pedestrian = adjacency[:, :, count:, :1].contiguous()  # (P, C, N, 1)
-    return mixed_rows, torch.addcmul(to_pedestrian * pedestrian, diagonal, objects)  # (P, C, N, H)
+    return mixed_rows, (to_pedestrian * pedestrian).addcmul_(diagonal, objects)  # (P, C, N, H), one allocation
 
 
 class OnlineGraphStep(nn.Module):
@@ -160,6 +161,35 @@ class OnlineGraphStep(nn.Module):
     def initial_box_history(self, count: int) -> torch.Tensor:
         """Box histories (count, 15, 8) of `count` new pedestrians (overwritten at their row 0)."""
         return torch.zeros(count, self.history, 8)
+
+    def example_inputs(self, count: int, objects: int, seed: int = 0) -> dict[str, torch.Tensor]:
+        """Seeded inputs of `count` pedestrians with `objects` object slots, by `input_names` (rows 0, T + 3, ...;
+        random states): for tracing, exporting and checking an exported step."""
+        generator = torch.Generator().manual_seed(seed)
+        config = self.config
+        classes = max(int(config.n_object_classes or 1), 1)
+        values = {
+            "pedestrian": torch.randn(count, config.pedestrian_dim, generator=generator),
+            "context": torch.randn(count, config.context_dim, generator=generator),
+            "objects": torch.randn(count, objects, config.object_dim, generator=generator),
+            "spatial": torch.randn(count, objects, 8, generator=generator) * 0.3,
+            "object_mask": torch.rand(count, objects, generator=generator) > 0.3,
+            "context_spatial": torch.randn(count, 8, generator=generator) * 0.3,
+            "object_class": torch.randint(0, classes, (count, objects), generator=generator),
+            "row": (torch.arange(count) * (self.obs_frames + 3)) % (4 * self.obs_frames),
+            "state": torch.randn(count, self.chains, len(self.grus), self.hidden, generator=generator) * 0.5,
+            "box_history": torch.randn(count, self.history, 8, generator=generator) * 0.3,
+        }
+        return {name: values[name] for name in self.input_names}
+
+    def traced(self) -> torch.jit.ScriptModule:
+        """This step traced and frozen for inference (TorchScript): the same numbers, less Python per frame;
+        any number of pedestrians and object slots."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch.jit's deprecation notices and tracer remarks on constant shapes
+            with torch.inference_mode():
+                traced = torch.jit.trace(self, tuple(self.example_inputs(2, 3).values()), check_trace=False)
+            return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
     def _schedule(self, row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per pedestrian: the slots (P, C) to zero now, each slot's rows seen before this one (P, C),
@@ -315,7 +345,7 @@ class OnlineGraphStep(nn.Module):
                 rows, objects = _layer(adjacency, rows, objects, weight, star, last and not keep_objects)
             if not last:
                 rows = F.relu(rows)
-                objects = None if objects is None else F.relu(objects)
+                objects = None if objects is None else objects.relu_()  # a fresh tensor after every layer
         parts = list(rows.expand(-1, chains, -1, -1).unbind(2))
         if keep_objects:
             pooled, _ = masked_pool(objects.expand(-1, chains, -1, -1), mask_f.unsqueeze(1))  # (P, C, H)

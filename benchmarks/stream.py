@@ -1,0 +1,186 @@
+"""Online step latency of the graph stage: features given, one CPU thread, 1, 10 and 30 pedestrians with N
+objects each -> one JSON object on stdout (milliseconds per frame, p50 and p99, wall clock and CPU time).
+
+Variants, measured interleaved in rounds so that the machine's load falls on all alike:
+- `eager`: `OnlineGraphStep` (staggered chains, the exact equivalent of eval's windows) in PyTorch;
+- `torchscript`: the same step traced and frozen (`torch.jit.optimize_for_inference`);
+- `window`: the naive exact alternative, `GraphIntentModel.forward` on each pedestrian's last T frames
+  every frame (what an online user without recurrent state would run).
+`latency_ms` is the `--report` variant. The network has random weights (latency does not depend on
+them) unless `--checkpoint RUN` names a trained run; its dims are JAAD geometry mode's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from stipgraph.graphmodel.models.config import ModelConfig  # noqa: E402
+from stipgraph.graphmodel.models.graph import GraphIntentModel  # noqa: E402
+from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
+
+DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
+"""JAAD geometry mode's pedestrian, context and object feature widths."""
+VARIANTS = ("eager", "torchscript", "window")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def build(args: argparse.Namespace) -> GraphIntentModel:
+    if args.checkpoint:
+        from stipgraph.graphmodel import rundir
+
+        run = rundir.load_run(Path(args.checkpoint))
+        if run.network is None:
+            raise SystemExit(f"{args.checkpoint} is not a neural run")
+        return run.network.eval()
+    torch.manual_seed(0)
+    config = ModelConfig(**DIMS, hidden_size=args.hidden, edge_dim=args.edge, horizon_frames=args.horizon,
+                         box_motion=args.box_motion)
+    return GraphIntentModel(config).eval()
+
+
+def frame(count: int, objects: int, config: ModelConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    return {
+        "pedestrian": torch.randn(count, config.pedestrian_dim, generator=generator),
+        "context": torch.randn(count, config.context_dim, generator=generator),
+        "objects": torch.randn(count, objects, config.object_dim, generator=generator),
+        "spatial": torch.randn(count, objects, 8, generator=generator) * 0.3,
+        "object_mask": torch.ones(count, objects, dtype=torch.bool),
+        "context_spatial": torch.randn(count, 8, generator=generator) * 0.3,
+        "object_class": torch.zeros(count, objects, dtype=torch.long),
+    }
+
+
+class Runner:
+    """One variant at one pedestrian count: `step()` processes the next frame."""
+
+    def __init__(self, variant: str, model: GraphIntentModel, count: int, args: argparse.Namespace):
+        self.variant, self.model, self.count = variant, model, count
+        generator = torch.Generator().manual_seed(count)
+        self.frames = [frame(count, args.objects, model.config, generator) for _ in range(8)]
+        self.tick = 0
+        if variant == "window":
+            generator = torch.Generator().manual_seed(count)
+            self.window = {name: torch.stack([frame(count, args.objects, model.config, generator)[name]
+                                              for _ in range(args.obs)], dim=1)
+                           for name in self.frames[0]}
+            return
+        self.online = OnlineGraphStep(model, args.obs, args.stride)
+        self.state = self.online.initial_state(count)
+        self.history = self.online.initial_box_history(count)
+        self.rows = torch.arange(count) * 7 + 3 * args.obs  # staggered tracks, all past T rows
+        self.function = self.online
+        if variant == "torchscript":
+            with warnings.catch_warnings(), torch.inference_mode():
+                warnings.simplefilter("ignore")
+                traced = torch.jit.trace(self.online, self._inputs(), check_trace=False)
+                self.function = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+
+    def _inputs(self) -> tuple[torch.Tensor, ...]:
+        values = dict(self.frames[self.tick % len(self.frames)], row=self.rows, state=self.state,
+                      box_history=self.history)
+        return tuple(values[name] for name in self.online.input_names)
+
+    def step(self) -> None:
+        with torch.inference_mode():
+            if self.variant == "window":  # the next frame joins the window, the oldest leaves
+                new = self.frames[self.tick % len(self.frames)]
+                self.window = {name: torch.cat([value[:, 1:], new[name].unsqueeze(1)], dim=1)
+                               for name, value in self.window.items()}
+                self.model(**self.window)
+            else:
+                out = self.function(*self._inputs())
+                self.state = out[2]
+                if self.online.history:
+                    self.history = out[3]
+                self.rows = self.rows + 1
+        self.tick += 1
+
+
+def summarise(wall: list[float], cpu: list[float]) -> dict[str, float]:
+    wall_ms, cpu_ms = np.array(wall) * 1e3, np.array(cpu) * 1e3
+    return {"p50": round(float(np.percentile(wall_ms, 50)), 4), "p99": round(float(np.percentile(wall_ms, 99)), 4),
+            "cpu_p50": round(float(np.percentile(cpu_ms, 50)), 4), "cpu_p99": round(float(np.percentile(cpu_ms, 99)), 4),
+            "steps": len(wall)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pedestrians", type=int, nargs="+", default=[1, 10, 30])
+    parser.add_argument("--objects", type=int, default=10, help="object slots per pedestrian, all filled")
+    parser.add_argument("--hidden", type=int, default=64, help="hidden size (ModelConfig default 64)")
+    parser.add_argument("--edge", type=int, default=32, help="edge_dim (ModelConfig default 32)")
+    parser.add_argument("--obs", type=int, default=30, help="observed frames T")
+    parser.add_argument("--horizon", type=int, default=30, help="future frames K")
+    parser.add_argument("--stride", type=int, default=1, help="window start every STRIDE rows: T/STRIDE chains")
+    parser.add_argument("--box-motion", action="store_true", help="the box_motion switch (a box history per track)")
+    parser.add_argument("--checkpoint", default=None, help="a trained run instead of random weights")
+    parser.add_argument("--steps", type=int, default=200, help="timed frames per variant, count and round")
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all variants")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--report", default="eager", choices=VARIANTS, help="the variant `latency_ms` shows")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model = build(args)
+    load_before = os.getloadavg()
+    runners = {(variant, count): Runner(variant, model, count, args)
+               for count in args.pedestrians for variant in args.variants}
+    times: dict[tuple[str, int], tuple[list[float], list[float]]] = {key: ([], []) for key in runners}
+    started = time.perf_counter()
+    for _ in range(args.rounds):
+        for key, runner in runners.items():
+            for _ in range(args.warmup):
+                runner.step()
+            wall, cpu = times[key]
+            for _ in range(args.steps):
+                w0, c0 = time.perf_counter(), time.thread_time()
+                runner.step()
+                cpu.append(time.thread_time() - c0)
+                wall.append(time.perf_counter() - w0)
+    results = {variant: {str(count): summarise(*times[(variant, count)]) for count in args.pedestrians}
+               for variant in args.variants}
+    config = model.config
+    chains = runners[next(iter(runners))].online.chains if hasattr(runners[next(iter(runners))], "online") else None
+    report = results.get(args.report) or results[args.variants[0]]
+    print(json.dumps({
+        "latency_ms": {count: {"p50": value["p50"], "p99": value["p99"]} for count, value in report.items()},
+        "reported_variant": args.report if args.report in results else args.variants[0],
+        "variants": results,
+        "target": {"pedestrians": 10, "p50_ms": 1.0, "met": bool(report.get("10", {}).get("p50", 1e9) <= 1.0)},
+        "settings": {"hidden_size": config.hidden_size, "edge_dim": config.edge_dim, "graph_layers": config.graph_layers,
+                     "obs_frames": args.obs, "horizon_frames": config.horizon_frames, "stride": args.stride,
+                     "chains_per_pedestrian": chains, "objects_per_pedestrian": args.objects,
+                     "box_motion": config.box_motion, "model": config.model, "threads": torch.get_num_threads(),
+                     "checkpoint": args.checkpoint, "steps_per_point": args.steps * args.rounds},
+        "machine": {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "torch": torch.__version__,
+                    "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                    "loadavg_before": [round(v, 2) for v in load_before],
+                    "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+                    "seconds": round(time.perf_counter() - started, 1)},
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()
