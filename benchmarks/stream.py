@@ -1,5 +1,6 @@
-"""Online step latency of the graph stage: features given, one CPU thread, 1, 10 and 30 pedestrians with N
-objects each -> one JSON object on stdout (milliseconds per frame, p50 and p99, wall clock and CPU time).
+"""Online step latency of the graph stage (features given, one CPU thread) at 1, 10, 30 pedestrians -> JSON.
+
+Milliseconds per frame, p50 and p99 of wall clock and CPU time, for 1, 10 and 30 pedestrians with N objects each.
 
 Variants, measured interleaved in rounds so that the machine's load falls on all alike:
 - `eager`: `OnlineGraphStep` (staggered chains, the exact equivalent of eval's windows) in PyTorch;

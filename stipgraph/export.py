@@ -1,6 +1,7 @@
-"""A trained run folder -> its online step (one frame of P pedestrians and their recurrent states in, K future
-crossing logits and the next states out) as a TorchScript or ONNX file, and beside it `<stem>.example.npz`:
-named example inputs and PyTorch's outputs for them, keyed by the file's input and output names.
+"""A run folder -> its online step as a TorchScript or ONNX file, with named example inputs and outputs beside it.
+
+Beside FILE, `<stem>.example.npz` holds named example inputs and PyTorch's outputs for them, keyed by
+the file's input and output names.
 
 The step is `graphmodel.models.online.OnlineGraphStep`; its inputs are the frame tensors the model
 reads (pedestrian (P, Dp), context (P, Dc), objects (P, N, Do), spatial (P, N, 8), object_mask

@@ -1,6 +1,7 @@
-"""A dataset video (or one's own clip with a JAAD annotation file) and a trained run -> an mp4 of the same
-frame count and size, each annotated pedestrian's box coloured by its forecast crossing probability, with
-a small bar of its K-frame forecast; on a blank canvas when there is no video.
+"""A video (a dataset's, a JAAD-format clip, or a blank canvas) and a run -> an mp4 with forecast boxes drawn.
+
+Each annotated pedestrian's box is coloured by its forecast crossing probability, with a small bar of
+its K-frame forecast; the mp4 has the source's frame count and size.
 
 The forecasts come from `OnlinePredictor` fed the annotated boxes frame by frame (geometry mode
 needs only them; visual mode also the decoded frames), so every box shows what the model would

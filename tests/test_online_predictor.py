@@ -127,4 +127,4 @@ def test_refusals(graph_run, tmp_path):
 def test_top_level_names_import_lazily():
     assert stipgraph.OnlinePredictor is OnlinePredictor and stipgraph.Pedestrian is Pedestrian
     with pytest.raises(AttributeError, match="no attribute 'NoSuchThing'"):
-        getattr(stipgraph, "NoSuchThing")
+        _ = stipgraph.NoSuchThing

@@ -1,5 +1,4 @@
-"""Online crossing prediction next to a tracker: `OnlinePredictor` (a run folder in, per frame and
-pedestrian the K future crossing probabilities out) and the per-frame inputs it takes.
+"""Online crossing prediction next to a tracker: a run folder and per-frame boxes in, K-frame forecasts out.
 
     from stipgraph import OnlinePredictor, Pedestrian
 

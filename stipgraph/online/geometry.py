@@ -1,5 +1,4 @@
-"""Per-frame tracked boxes, other objects and frame context -> geometry-mode feature rows of that frame,
-computed by stage one's own functions from the recent history kept here.
+"""Per-frame boxes, objects and frame context -> that frame's geometry-mode feature rows, by stage one's functions.
 
 Every geometry feature is causal (backward differences over at most `LONG_LAG_FRAMES` rows of a
 track, frame context over at most the spec's `lookback` frames), so the last rows of each track

@@ -1,5 +1,4 @@
-"""What a caller hands the online predictor per frame (tracked pedestrians, other objects) and what it gets
-back (per pedestrian, K future crossing probabilities), checked into the arrays the feature sources read."""
+"""The online predictor's per-frame inputs (pedestrians, objects) -> checked arrays; its per-pedestrian output."""
 
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""A trained run folder and a stream of frames (tracked pedestrians, other objects, frame context, and in
-visual mode the image) -> per pedestrian and frame, the crossing probability at each of the next K frames.
+"""A run folder and a stream of frames -> per pedestrian and frame, crossing probabilities for the next K frames.
 
 The forecast at a frame is `eval`'s forecast for the window of the track's last T rows ending
 there: features come from stage one's own functions over the history kept (`online.geometry`,

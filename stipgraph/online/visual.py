@@ -1,5 +1,4 @@
-"""Per-frame RGB image, tracked boxes and other objects (with masks or as filled boxes) -> visual-mode feature
-rows of that frame, through stage one's crops, union-box masks, object choice and frozen encoders.
+"""A frame's RGB image, boxes and objects -> its visual-mode feature rows, through stage one's crops and encoders.
 
 The objects of a frame are what the `gt` segmenter gives offline: every tracked pedestrian as a
 person (its filled box) and then the given objects, with their masks where given. Per pedestrian:

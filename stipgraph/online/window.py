@@ -1,6 +1,7 @@
-"""Per-track feature rows of the last T frames -> each frame's window per track, scored by a run's own
-predictor: the online path of the models without a recurrent step (temporal=false, cnn1d, gru_boxes,
-the classical estimators), the same code `eval` runs on the same windows."""
+"""Per-track feature rows of the last T frames -> each frame's window per track, scored by the run's predictor.
+
+The online path of the models without a recurrent step (temporal=false, cnn1d, gru_boxes, the
+classical estimators): the same code `eval` runs on the same windows."""
 
 from __future__ import annotations
 

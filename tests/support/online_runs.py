@@ -1,5 +1,4 @@
-"""Helpers of the online tests: tiny crossing runs on a cache, eval's probabilities per window, and the
-annotated boxes of a video fed to an `OnlinePredictor` frame by frame."""
+"""Online test helpers: tiny crossing runs, eval's probabilities per window, annotated boxes fed frame by frame."""
 
 from __future__ import annotations
 

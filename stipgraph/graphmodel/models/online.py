@@ -1,5 +1,4 @@
-"""A trained recurrent `GraphIntentModel` -> its online step: one frame's inputs for P pedestrians and their
-recurrent states in, future crossing logits (P, K) and the next states out.
+"""A recurrent `GraphIntentModel` -> its online step: a frame and the states in, future logits and states out.
 
 Offline, a window of T observed frames starts every GRU at zero at its first frame. To give at
 every frame exactly the prediction of the window of the last T frames ending there, each
