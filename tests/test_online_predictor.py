@@ -1,7 +1,8 @@
 """The online predictor against offline `eval`: fed the real JAAD val annotations frame by frame, it gives
 at each window's last observed frame the probabilities `eval` scores for that window (within 1e-5), for the
-recurrent graph model (its online step) and a model scored through the window buffer; tracks start, carry
-on across gaps within the patience, and are dropped after it; calibration and refusals."""
+recurrent graph model (its online step, eager and traced) and a model scored through the window buffer, and
+on synthetic PIE and STIP with their objects and ego motion; tracks start, carry on across gaps within the
+patience, and are dropped after it; calibration and refusals."""
 
 from __future__ import annotations
 
@@ -13,9 +14,13 @@ import torch
 from support.online_runs import HORIZON, OBS, eval_probabilities, stream_video, train_run
 
 import stipgraph
-from stipgraph.datasets import jaad
+from stipgraph.datasets import jaad, synth
+from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
+from stipgraph.extract.config import FeaturesConfig
+from stipgraph.extract.run import run_features
 from stipgraph.online import OnlinePredictor, Pedestrian
+from stipgraph.render import frame_objects
 
 torch.set_num_threads(1)
 FOREVER = 10**6
@@ -61,6 +66,32 @@ def test_window_buffer_model_online_equals_eval(tiny_cache, small_jaad_root, tmp
     run_dir = train_run(tiny_cache, tmp_path / "cnn", model="cnn1d")
     worst, predictor = compare_with_eval(run_dir, tiny_cache, small_jaad_root, val_videos(small_jaad_root))
     assert not predictor.recurrent
+    assert worst < 1e-5, worst
+
+
+@pytest.mark.parametrize("dataset, seed", [("pie", 2), ("stip", 2)])
+def test_geometry_online_equals_eval_with_objects_and_ego_motion(dataset, seed, tmp_path):
+    """Synthetic PIE (traffic objects with their own motion, ego motion from OBD over a trailing window) and
+    STIP (three cameras on one canvas): the objects and context the readers give, frame by frame."""
+    root = synth.generate(dataset, tmp_path / "root", videos=4, seed=seed, frames=90, write_videos=False)
+    cache = run_features(FeaturesConfig(dataset=dataset, root=root, out=tmp_path / "cache.h5", progress=False))
+    run_dir = train_run(cache, tmp_path / "run")
+    expected = eval_probabilities(run_dir, cache)
+    assert expected
+    reader, worst = get_reader(dataset), 0.0
+    for video_id in sorted({video for video, _, _ in expected}):
+        video = reader.read_video(root, video_id)
+        predictor = OnlinePredictor.load(run_dir, video.width, video.height, patience=FOREVER, scene=video.scene)
+        found, by_frame = {}, frame_objects(video)
+        for frame in range(video.n_frames):
+            pedestrians, objects, _ = by_frame.get(frame, ([], [], []))
+            context = {name: values[frame] for name, values in video.context.items()}
+            for track_id, forecast in predictor.update(frame, pedestrians, objects, context).items():
+                found[(track_id, forecast.rows - 1)] = forecast
+        for (v, track, row), probabilities in expected.items():
+            if v == video_id:
+                assert found[(track, row)].complete
+                worst = max(worst, float(np.abs(found[(track, row)].probabilities - probabilities).max()))
     assert worst < 1e-5, worst
 
 
