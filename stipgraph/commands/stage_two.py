@@ -93,8 +93,11 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
 
     `--train-splits train,val` (or `--from-cv CV.json`) fits on every labelled video instead.
     `--model location` trains the location-centric variant: will any pedestrian be crossing
-    inside the trapezoid the car covers within the horizon.
+    inside the trapezoid the car covers within the horizon. Under `torchrun --nproc-per-node N
+    -m stipgraph train ...` N processes train one model with DDP (gloo on the CPU, NCCL on GPUs);
+    `--batch-size` stays the windows per step over all of them; rank 0 writes the run folder.
     """
+    from stipgraph.graphmodel import distributed
     from stipgraph.graphmodel import train as training
     from stipgraph.graphmodel.options import train_config, train_config_from_cv
 
@@ -109,7 +112,10 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
     else:
         config = train_config(overrides, TRAIN_FLAGS, **options)
     result = training.run(config)
-    click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
+    if result.get("skipped"):  # a classical model under torchrun, on a rank other than 0
+        click.echo(result["skipped"], err=True)
+    elif distributed.is_main_process():
+        click.echo(f"best epoch {result.get('best_epoch')}; run written to {options['out']}")
 
 
 @click.command()

@@ -10,6 +10,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from stipgraph.graphmodel.distributed import Shard
+
 Inputs = Callable[[dict[str, torch.Tensor], Any], dict[str, torch.Tensor]]
 """(batch, device) -> the model's input tensors: a task's `inputs`."""
 
@@ -23,18 +25,25 @@ class NonFinite(Exception):
 
 
 def train_one_epoch(model: torch.nn.Module, train_set, loss_fn, optimiser, inputs: Inputs, batch_size: int,
-                    device: Any, grad_clip: float, rng: np.random.Generator, pause: float = 0.0) -> float:
+                    device: Any, grad_clip: float, rng: np.random.Generator, pause: float = 0.0,
+                    shard: Shard | None = None) -> float:
     """One pass over shuffled training windows; returns the mean batch loss.
 
     Raises `NonFinite` before a step on a non-finite loss or gradient norm. `pause` seconds of
-    sleep follow every step (a test hook).
+    sleep follow every step (a test hook). With a `shard` (distributed training, `model` a DDP
+    module) this process runs its share of every batch and the loss is the whole batch's.
     """
     model.train()
     total, batches = 0.0, 0
-    for number, batch in enumerate(train_set.batches(batch_size, shuffle=True, rng=rng), 1):
+    source = (train_set.batches(batch_size, shuffle=True, rng=rng) if shard is None
+              else shard.batches(train_set, batch_size, rng))
+    for number, batch in enumerate(source, 1):
         optimiser.zero_grad()
         loss = loss_fn(model(**inputs(batch, device)), batch)
-        value = loss.item()
+        if shard is None:
+            value = loss.item()
+        else:
+            loss, value = shard.combine(loss)
         if not math.isfinite(value):
             raise NonFinite("training loss", value, number)
         loss.backward()

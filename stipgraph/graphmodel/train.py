@@ -13,6 +13,11 @@ optimiser, scheduler, torch and numpy RNG states, history, best-so-far), so a ru
 moment and restarted with `resume` ends bit-for-bit where an uninterrupted run would. A non-finite
 loss or gradient stops training with one line naming the epoch and batch; the checkpoints of the
 last good epoch stay. Classical models are fitted once on the same windows.
+
+Under torchrun (`distributed.py`) each process trains on its share of every batch through DDP; rank 0
+alone reads last.pt, validates, calibrates and writes the run folder, and sends what every rank needs
+(the resume state, each epoch's val results) to the others, so all ranks select, schedule and stop
+alike. A classical model is fitted by rank 0 alone.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from tqdm import tqdm
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import engine, registry, rundir
+from stipgraph.graphmodel import distributed, engine, registry, rundir
 from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, run_calibration
 from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.models import classical
@@ -127,8 +132,12 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
     RUN/last.pt (without a last.pt it starts afresh); a fresh start removes the previous run's files."""
     spec, cfg = resolve(cfg)
     if not spec.neural:
+        if not distributed.is_main_process():
+            return {"run_dir": str(cfg.out), "skipped": f"rank {distributed.environment()[0]}: model {cfg.model} "
+                                                         "is classical and is fitted on rank 0 alone"}
         return _fit_classical(spec, cfg)
-    return _train_network(spec, cfg)
+    with distributed.session(cfg.device) as context:
+        return _train_network(spec, cfg, context)
 
 
 def _model_config(spec: registry.ModelSpec, cfg: TrainConfig, facts: dict[str, Any]) -> Any:
@@ -260,12 +269,30 @@ def _calibrate(spec: registry.ModelSpec, model: torch.nn.Module, cfg: TrainConfi
     return record
 
 
-def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]:
+def _validate(task: Any, model: torch.nn.Module, val_set: Any, loss_fn: Any,
+              cfg: TrainConfig) -> tuple[float, dict[str, Any]]:
+    """(val loss, the task's val metrics) of `model`; NonFinite on a non-finite val loss."""
+    val_loss = engine.evaluate_loss(model, val_set, loss_fn, task.inputs, cfg.batch_size, cfg.device)
+    if not math.isfinite(val_loss):
+        raise engine.NonFinite("validation loss", val_loss, None)
+    outputs = engine.predict(model, val_set, task.inputs, task.output_keys, cfg.batch_size)
+    return val_loss, task.metrics(cfg, val_set, outputs)
+
+
+def _quiet(message: str) -> None:
+    """The log of a rank other than 0, which writes nothing."""
+
+
+def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
+                   context: distributed.Context = distributed.SINGLE) -> dict[str, Any]:
     task = spec.task
     out = Path(cfg.out)
     last_path = out / LAST_FILE
     train_dict = cfg.to_dict()
-    last = _load_last(last_path) if cfg.resume and last_path.is_file() else None
+    last = context.from_main(lambda: _load_last(last_path) if cfg.resume and last_path.is_file() else None)
+    asked = cfg
+    if context.active:
+        cfg = dataclasses.replace(cfg, device=context.device(cfg.device), progress=cfg.progress and context.is_main)
     torch.set_num_threads(max(1, cfg.num_threads))
     seed_everything(cfg.seed)
     started = time.perf_counter()
@@ -285,23 +312,26 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
     columns = metric_columns(task.val_columns)
     patience = cfg.patience if cfg.selects_on_val else 0
 
-    out.mkdir(parents=True, exist_ok=True)
-    log = RunLog(out / LOG_FILE, fresh=last is None)
+    main = context.is_main
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    log = RunLog(out / LOG_FILE, fresh=last is None) if main else _quiet
     if last is None:
-        for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE, ESTIMATOR_FILE):
-            (out / stale).unlink(missing_ok=True)
-        run_config = run_config_of(cfg, model_cfg, data)
-        write_json_atomic(out / CONFIG_FILE, run_config)
+        run_config = run_config_of(asked, model_cfg, data)
+        if main:
+            for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE, ESTIMATOR_FILE):
+                (out / stale).unlink(missing_ok=True)
+            write_json_atomic(out / CONFIG_FILE, run_config)
         history, best, epochs_since_best, finished, stopped_early, first_epoch = [], None, 0, False, False, 1
         held_out = f"{len(val_set)} val" if val_set is not None else "no val (fitted on train and val)"
         log(f"start: seed {cfg.seed}, {len(train_set)} train / {held_out} windows, {cfg.epochs} epochs, "
-            f"lr {cfg.lr} ({cfg.lr_schedule}), patience {patience or 'off'}"
+            f"lr {cfg.lr} ({cfg.lr_schedule}), patience {patience or 'off'}{context.describe()}"
             + (" (resume asked, but no last.pt: started afresh)" if cfg.resume else ""))
         if cfg.init is not None:
             _initialise(model, cfg.init, log)
     else:
         run_config = last["config"]
-        if not (out / CONFIG_FILE).is_file() or json.loads((out / CONFIG_FILE).read_text()) != run_config:
+        if main and (not (out / CONFIG_FILE).is_file() or json.loads((out / CONFIG_FILE).read_text()) != run_config):
             write_json_atomic(out / CONFIG_FILE, run_config)
         model.load_state_dict(last["model"])
         optimiser.load_state_dict(last["optimiser"])
@@ -311,10 +341,17 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
         history, best = list(last["history"]), last["best"]
         epochs_since_best, finished, stopped_early = last["epochs_since_best"], last["finished"], last["stopped_early"]
         first_epoch = int(last["epoch"]) + 1
-        write_metrics(out / METRICS_FILE, history, columns)
-        log(f"resume after epoch {last['epoch']}" + (" (already finished)" if finished else ""))
+        if main:
+            write_metrics(out / METRICS_FILE, history, columns)
+        log(f"resume after epoch {last['epoch']}{context.describe()}" + (" (already finished)" if finished else ""))
 
-    tensorboard = TensorBoard(out / TENSORBOARD_DIR, log, columns) if not finished else None
+    def probe() -> torch.Tensor:  # the loss of the first batch (DDP: which parameters the loss leaves unused)
+        batch = train_set.batch(range(min(cfg.batch_size, len(train_set))))
+        return loss_fn(model(**task.inputs(batch, cfg.device)), batch)
+
+    network = context.wrap(model, probe)  # what trains; `model` (the same parameters) validates and is saved
+    shard = context.shard()
+    tensorboard = TensorBoard(out / TENSORBOARD_DIR, log, columns) if main and not finished else None
     slow, pause = (float(os.environ.get(name) or 0) for name in (SLOW_EPOCH_ENV, SLOW_BATCH_ENV))
     epoch = first_epoch - 1
     try:
@@ -324,22 +361,20 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
         for epoch in bar:
             epoch_start = time.perf_counter()
             lr = float(optimiser.param_groups[0]["lr"])
-            train_loss = engine.train_one_epoch(model, train_set, loss_fn, optimiser, task.inputs, cfg.batch_size,
-                                                cfg.device, cfg.grad_clip, rng, pause)
+            context.seed_epoch(cfg.seed, epoch)
+            train_loss = engine.train_one_epoch(network, train_set, loss_fn, optimiser, task.inputs, cfg.batch_size,
+                                                cfg.device, cfg.grad_clip, rng, pause, shard)
             if val_set is not None:
-                val_loss = engine.evaluate_loss(model, val_set, loss_fn, task.inputs, cfg.batch_size, cfg.device)
-                if not math.isfinite(val_loss):
-                    raise engine.NonFinite("validation loss", val_loss, None)
-                outputs = engine.predict(model, val_set, task.inputs, task.output_keys, cfg.batch_size)
-                val = task.metrics(cfg, val_set, outputs)
+                val_loss, val = context.from_main(lambda: _validate(task, model, val_set, loss_fn, cfg))
                 score = task.score(val)
                 improved = best is None or score > tuple(best["score"])
             else:  # fitted on val too: nothing to select on, the last epoch is kept
                 val_loss, val, score, improved = None, {}, (float(epoch), 0.0), True
             if improved:
                 best, epochs_since_best = {"epoch": epoch, "score": list(score), "val": val}, 0
-                rundir.save_torch({"state_dict": model.state_dict(), "config": run_config, "epoch": epoch},
-                                  out / CHECKPOINT_FILE)
+                if main:
+                    rundir.save_torch({"state_dict": model.state_dict(), "config": run_config, "epoch": epoch},
+                                      out / CHECKPOINT_FILE)
             else:
                 epochs_since_best += 1
             if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
@@ -352,15 +387,16 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
                    **{f"val_{name}": val.get(name) for name in task.val_columns}, "lr": lr,
                    "seconds": time.perf_counter() - epoch_start, "best": int(improved)}
             history.append(row)
-            rundir.save_torch({
-                "format": LAST_FORMAT, "epoch": epoch, "config": run_config, "model": model.state_dict(),
-                "optimiser": optimiser.state_dict(),
-                "scheduler": None if scheduler is None else scheduler.state_dict(),
-                "rng": _rng_state(rng), "history": history, "best": best, "epochs_since_best": epochs_since_best,
-                "finished": finished, "stopped_early": stopped_early,
-            }, last_path)
-            write_metrics(out / METRICS_FILE, history, columns)
-            tensorboard.epoch(row)
+            if main:
+                rundir.save_torch({
+                    "format": LAST_FORMAT, "epoch": epoch, "config": run_config, "model": model.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "scheduler": None if scheduler is None else scheduler.state_dict(),
+                    "rng": _rng_state(rng), "history": history, "best": best, "epochs_since_best": epochs_since_best,
+                    "finished": finished, "stopped_early": stopped_early,
+                }, last_path)
+                write_metrics(out / METRICS_FILE, history, columns)
+                tensorboard.epoch(row)
             val_text = "-" if val_loss is None else f"{val_loss:.4f}"
             log(f"epoch {epoch}: train loss {train_loss:.4f}, val loss {val_text}, val auc {_fmt(val.get('auc'))}"
                 + (" (kept)" if improved else ""))
@@ -384,12 +420,12 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
 
     temperature = None
     if val_set is not None:
-        calibration = _calibrate(spec, model, cfg, val_set, out)
+        calibration = context.from_main(lambda: _calibrate(spec, model, cfg, val_set, out))
         temperature = calibration["temperature"]
         log(f"done: kept epoch {best['epoch']}; temperature {calibration['temperature']:.4f} fitted on val "
             f"(ECE {_fmt(calibration['ece_before'])} -> {_fmt(calibration['ece_after'])})")
     elif cfg.from_cv is not None:
-        calibration = _calibration_from_cv(cfg, data, out / CHECKPOINT_FILE, best["epoch"])
+        calibration = context.from_main(lambda: _calibration_from_cv(cfg, data, out / CHECKPOINT_FILE, best["epoch"]))
         temperature = calibration["temperature"]
         log(f"done: kept the last epoch, {best['epoch']}; temperature {temperature:.4f} from the cross-validation "
             f"{cfg.from_cv}")

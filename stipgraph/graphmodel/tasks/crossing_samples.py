@@ -304,6 +304,12 @@ class SampleSet:
         self, batch_size: int, shuffle: bool = False, rng: np.random.Generator | None = None
     ) -> Iterator[dict[str, torch.Tensor]]:
         """Consecutive batches over all windows; shuffled with `rng` when asked (streaming: by chunks of videos)."""
+        order = self.order(shuffle, rng)
+        for begin in range(0, len(order), batch_size):
+            yield self.batch(order[begin : begin + batch_size])
+
+    def order(self, shuffle: bool = False, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The window indices `batches` visits: in order, or shuffled with `rng` (streaming: by chunks of videos)."""
         order = np.arange(len(self.windows))
         if shuffle:
             rng = rng or np.random.default_rng(0)
@@ -311,8 +317,7 @@ class SampleSet:
                 order = self._chunked_order(rng)
             else:
                 rng.shuffle(order)
-        for begin in range(0, len(order), batch_size):
-            yield self.batch(order[begin : begin + batch_size])
+        return order
 
     def _chunked_order(self, rng: np.random.Generator) -> np.ndarray:
         """Window indices: tracks in random order, grouped into chunks that fill at most half the

@@ -215,11 +215,16 @@ class LocationSampleSet:
     def batches(self, batch_size: int, shuffle: bool = False,
                 rng: np.random.Generator | None = None) -> Iterator[dict[str, torch.Tensor]]:
         """Consecutive batches over all windows; shuffled with `rng` when asked."""
+        order = self.order(shuffle, rng)
+        for begin in range(0, len(order), batch_size):
+            yield self.batch(order[begin : begin + batch_size])
+
+    def order(self, shuffle: bool = False, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The window indices `batches` visits: in order, or shuffled with `rng`."""
         order = np.arange(len(self.windows))
         if shuffle:
             (rng or np.random.default_rng(0)).shuffle(order)
-        for begin in range(0, len(order), batch_size):
-            yield self.batch(order[begin : begin + batch_size])
+        return order
 
 
 
