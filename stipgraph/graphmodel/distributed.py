@@ -18,8 +18,9 @@ from __future__ import annotations
 import contextlib
 import inspect
 import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -120,7 +121,7 @@ class Context:
         if self.is_main:
             try:
                 message[0] = ("ok", compute())
-            except Exception as caught:  # sent on, so no rank waits for a result that never comes
+            except Exception as caught:  # noqa: BLE001 - any error is sent on, so no rank waits for a result
                 error = caught
                 message[0] = ("error", str(caught))
         dist.broadcast_object_list(message, src=0)
