@@ -8,7 +8,7 @@ OUT ?= out
 MODE ?= geometry
 PYTEST_ARGS ?=
 
-.PHONY: install test demo features results clean
+.PHONY: install test demo features results bench clean
 
 $(BIN)/stipgraph: pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,16 @@ features: install
 # Resumable: rerun after an interruption.
 results: install
 	$(BIN)/python benchmarks/results.py --out $(OUT)/results --docs docs --readme README.md
+
+# Issue 13's benchmarks, each printing one JSON object (also kept in $(OUT)/bench/): streaming
+# (benchmarks/stream.py), one training epoch cached vs end to end, eval throughput on cached features.
+BENCHMARKS ?= stream train eval
+bench: install
+	@mkdir -p $(OUT)/bench
+	@set -e; for name in $(BENCHMARKS); do \
+		echo "benchmarks/$$name.py" >&2; \
+		$(BIN)/python benchmarks/$$name.py > $(OUT)/bench/$$name.json; cat $(OUT)/bench/$$name.json; \
+	done
 
 clean:
 	rm -rf $(OUT) .pytest_cache
