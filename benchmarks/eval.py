@@ -68,11 +68,12 @@ def best_of(repeat: int, work) -> tuple[float, Any]:
 def measure_model(model: str, cache: Path, folder: Path, args: argparse.Namespace) -> dict[str, Any]:
     """Train `model` one epoch, then time its predictor and the whole eval on `args.split`."""
     run_dir = folder / f"run_{model}"
-    began = time.perf_counter()
+    train_seconds = None  # a kept run (--keep) is not trained again
     if not (run_dir / "config.json").is_file():
+        began = time.perf_counter()
         train.run(train_config(cache=cache, out=run_dir, model=model, horizon_frames=args.horizon, epochs=1,
                                num_threads=args.threads, device=args.device, progress=False))
-    train_seconds = time.perf_counter() - began
+        train_seconds = round(time.perf_counter() - began, 2)
     torch.set_num_threads(args.threads)
     loaded = rundir.load_run(run_dir, args.device, args.batch_size)
     settings = loaded.spec.task.eval_config(loaded.train, EvalConfig(cache=cache, checkpoint=run_dir,
@@ -92,7 +93,7 @@ def measure_model(model: str, cache: Path, folder: Path, args: argparse.Namespac
         "eval_windows_per_s": round(windows / eval_seconds, 1),
         "eval_seconds": round(eval_seconds, 4),
         "auc": result.get("auc"),
-        "one_epoch_train_seconds": round(train_seconds, 2),
+        "one_epoch_train_seconds": train_seconds,
     }
 
 
