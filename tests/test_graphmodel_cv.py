@@ -184,3 +184,9 @@ def test_cv_command_prints_intervals_and_refuses_bad_folds(split_cache, tmp_path
     assert "auc" in done.output and "[" in done.output and "95% interval" in done.output
     refused = runner.invoke(main, [*args, "--folds", "50", "--json", str(tmp_path / "other.json")])
     assert refused.exit_code == 2 and "folds must be in 2.." in refused.output
+
+
+def test_cv_refuses_torchrun(split_cache, tmp_path, monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(InputError, match="without torchrun"):
+        run_cv(cv_config(split_cache, tmp_path))

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import rundir, train
+from stipgraph.graphmodel import distributed, rundir, train
 from stipgraph.graphmodel.bootstrap import DRAWS, combine, metric_replicates, summarise
 from stipgraph.graphmodel.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
 from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
@@ -128,6 +128,9 @@ def _json_ready(value: Any) -> Any:
 def run_cv(cfg: CVConfig) -> dict[str, Any]:
     """Cross-validate `cfg.train` over the labelled videos; writes `cfg.json_out` and returns its content."""
     started = time.perf_counter()
+    if distributed.environment()[1] > 1:
+        raise InputError("stipgraph cv runs in one process (each fold is a run of its own); start it without "
+                         "torchrun")
     spec, train_cfg = train.resolve(dataclasses.replace(cfg.train, train_splits=LABELLED_SPLITS, videos=None,
                                                         resume=False))
     task = spec.task
