@@ -14,7 +14,9 @@ given cache (the test of this script).
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
+import os
 import platform
 import re
 import subprocess
@@ -23,29 +25,40 @@ import time
 from pathlib import Path
 from typing import Any
 
-GRAPH = ["--model", "graph"]
-"""The graph model as `train` and `cv` run it by default (its recipe lives in the model's defaults)."""
+GRAPH_PAPER = ["--model", "graph", "--epochs", "8", "--set", "future_head=switching", "--set", "switching_loss=teacher",
+               "--set", "ego_motion=true", "--set", "box_motion=true", "--set", "pedestrian_skip=true",
+               "--set", "neighbour_dropout=0.5", "--set", "hidden_size=32", "--set", "edge_dim=16",
+               "--set", "dropout=0.3", "--set", "weight_decay=0.001", "--set", "input_noise=0.1",
+               "--set", "node_dropout=0.2", "--set", "aux_weight=1.0", "--set", "observed_weight=2.0"]
+"""The graph model under the paper protocol as chosen by CV: the two-state (switching) head trained branch by
+branch, ego-compensated and box motion, the pedestrian's own state beside the graph's, neighbourhood dropout,
+a smaller, more regularised network (docs/results.md has the study behind it)."""
+GRAPH_BENCHMARK = ["--model", "graph", "--epochs", "15", "--set", "ego_motion=true", "--set", "box_motion=true"]
+"""The graph model under the benchmark protocol as chosen by CV: the paper's network with box and ego motion."""
 PROTOCOLS = {
     "paper_h30": ["--protocol", "paper", "--horizon", "30"],
     "paper_h90": ["--protocol", "paper", "--horizon", "90"],
     "benchmark_beh": ["--protocol", "benchmark", "--subset", "beh"],
     "benchmark_all": ["--protocol", "benchmark", "--subset", "all"],
 }
+GRAPH = {"paper": GRAPH_PAPER, "benchmark": GRAPH_BENCHMARK}
 MODELS = {
     "graph": GRAPH,
     "boosted_switching": ["--model", "boosted_switching"],
     "boosted": ["--model", "boosted"],
-    "concat": ["--model", "concat"],
+    "concat": ["--model", "concat", "--epochs", "6"],
 }
-EXTRA = {"paper_h60_graph": ["--protocol", "paper", "--horizon", "60", *GRAPH]}
+EXTRA = {"paper_h60_graph": ["--protocol", "paper", "--horizon", "60", *GRAPH_PAPER]}
 """Runs beyond the table: the graph model at 60 frames, for the accuracy-per-future-frame figure."""
 TITLES = {"paper_h30": "Paper protocol, observe 30 frames, predict 30", "paper_h60": "observe 30, predict 60",
           "paper_h90": "Paper protocol, observe 30 frames, predict 90", "benchmark_beh": "Benchmark protocol, JAAD_beh",
           "benchmark_all": "Benchmark protocol, JAAD_all"}
 HEADLINE = {"paper_h30": ("accuracy_mean", "auc", "onset.auc"), "paper_h90": ("accuracy_mean", "auc", "onset.auc"),
-            "benchmark_beh": ("accuracy_mean", "auc_benchmark", "f1"),
-            "benchmark_all": ("accuracy_mean", "auc_benchmark", "f1")}
+            "benchmark_beh": ("accuracy", "auc_benchmark", "f1"),
+            "benchmark_all": ("accuracy", "auc_benchmark", "f1")}
 """The figures of each protocol the headline table shows (the issue's targets)."""
+NAMES = {"accuracy_mean": "accuracy (mean over future frames)", "auc": "AUC", "onset.auc": "onset AUC",
+         "auc_benchmark": "AUC (benchmark)", "f1": "F1", "accuracy": "accuracy"}
 COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
 README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
 
@@ -53,17 +66,25 @@ README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
 def stipgraph(*args: str) -> None:
     """Run one stipgraph command, failing loudly."""
     print("$ stipgraph " + " ".join(args), file=sys.stderr, flush=True)
-    subprocess.run([sys.executable, "-m", "stipgraph", *args], check=True)
+    env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ}  # idle torch threads sleep rather than spin on shared cores
+    subprocess.run([sys.executable, "-m", "stipgraph", *args], check=True, env=env)
 
 
 def runs(reduced: bool) -> dict[str, list[str]]:
     """Run name -> `stipgraph cv` options."""
     if reduced:
         small = ["--protocol", "paper", "--obs", "10", "--horizon", "6"]
-        return {"paper_h30_graph": [*small, *GRAPH, "--epochs", "1", "--set", "hidden_size=16"],
+        return {"paper_h30_graph": [*small, "--model", "graph", "--epochs", "1", "--set", "hidden_size=16",
+                                    "--set", "ego_motion=true", "--set", "pedestrian_skip=true"],
                 "paper_h30_boosted": [*small, "--model", "boosted"]}
-    table = {f"{protocol}_{model}": [*args, *MODELS[model]] for protocol, args in PROTOCOLS.items() for model in MODELS}
+    table = {f"{protocol}_{model}": [*args, *_recipe(MODELS[model], protocol)] for protocol, args in PROTOCOLS.items()
+             for model in MODELS}
     return {**table, **EXTRA}
+
+
+def _recipe(options: list[str] | dict[str, list[str]], protocol: str) -> list[str]:
+    """A model's options, or its options for this protocol's family (paper or benchmark)."""
+    return options[protocol.split("_")[0]] if isinstance(options, dict) else options
 
 
 def value(result: dict[str, Any], key: str) -> tuple[float | None, list[float] | None]:
@@ -92,18 +113,25 @@ def best_model(results: dict[str, dict[str, Any]], protocol: str, key: str) -> s
 
 
 def headline(results: dict[str, dict[str, Any]]) -> str:
-    """The README table: per protocol and model, the headline figures with intervals; the best marked."""
-    lines = ["| protocol | model | " + " | ".join(["figure 1", "figure 2", "figure 3"]) + " |", "|---|---|---|---|---|"]
-    for protocol, keys in HEADLINE.items():
-        best = best_model(results, protocol, keys[1])
-        for model in MODELS:
-            result = results.get(f"{protocol}_{model}")
-            if result is None:
-                continue
-            name = f"**{model}**" if model == best else model
-            cells = [f"{key} {cell(result, key)}" for key in keys]
-            lines.append(f"| {TITLES[protocol]} | {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """The README tables: per protocol family, each protocol and model with its headline figures and intervals;
+    the best model of each protocol by CV (on the middle figure, the AUC the issue's targets name) in bold."""
+    lines: list[str] = []
+    for family in ("paper", "benchmark"):
+        protocols = [protocol for protocol in HEADLINE if protocol.startswith(family)]
+        keys = HEADLINE[protocols[0]]
+        names = [NAMES.get(key, key) for key in keys]
+        lines += ["", "| protocol | model | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(keys)]
+        for protocol in protocols:
+            best = best_model(results, protocol, keys[1])
+            for model in MODELS:
+                result = results.get(f"{protocol}_{model}")
+                if result is not None:
+                    name = f"**{model}**" if model == best else model
+                    lines.append(f"| {TITLES[protocol]} | {name} | " + " | ".join(cell(result, key) for key in keys) + " |")
+    bests = [f"{TITLES[protocol]}: **{best_model(results, protocol, keys[1])}**" for protocol, keys in HEADLINE.items()
+             if best_model(results, protocol, keys[1])]
+    lines += ["", "Best by CV (highest pooled out-of-fold AUC): " + "; ".join(bests) + "."]
+    return "\n".join(lines).strip()
 
 
 def protocol_table(results: dict[str, dict[str, Any]], protocol: str, commands: dict[str, str]) -> str:
@@ -165,7 +193,7 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "stipgraph cv --cache out/results/jaad_geometry.h5 --folds 5 --json out/results/cv/NAME.json OPTIONS",
         "```",
         "",
-        f"for every row, with the OPTIONS of its last column. This run took {seconds / 60:.0f} minutes on "
+        f"for every row, with the OPTIONS of its last column. The cross-validations took {seconds / 60:.0f} minutes in all on "
         f"{platform.processor() or platform.machine()} ({platform.node()}), {_cores()} cores"
         + (" (reduced test run)" if reduced else "") + ".",
         "",
@@ -201,6 +229,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--bootstrap", type=int, default=1000)
     parser.add_argument("--reduced", action="store_true", help="a small run for the tests: two models, tiny settings")
+    parser.add_argument("--only", default=None,
+                        help="comma-separated run-name patterns (e.g. '*_boosted,paper_h30_*'): run just these, "
+                             "write no documents")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -208,7 +239,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.cache is None and not cache.exists():
         stipgraph("features", "--dataset", "jaad", "--sample", "--out", str(cache), "--no-progress")
     results, commands, seconds = {}, {}, {}
-    for name, options in runs(args.reduced).items():
+    selected = runs(args.reduced)
+    if args.only:
+        patterns = args.only.split(",")
+        selected = {name: options for name, options in selected.items()
+                    if any(fnmatch.fnmatch(name, pattern) for pattern in patterns)}
+    for name, options in selected.items():
         json_out = args.out / "cv" / f"{name}.json"
         commands[name] = " ".join(options)
         if not json_out.exists():
@@ -218,6 +254,10 @@ def main(argv: list[str] | None = None) -> None:
             seconds[name] = round(time.perf_counter() - begin, 1)
         results[name] = json.loads(json_out.read_text())
     total = time.perf_counter() - started
+    if args.only:
+        print(json.dumps({"seconds": seconds, "total_seconds": round(total, 1)}, indent=2))
+        return
+    total = sum(result.get("seconds", 0.0) for result in results.values())
     written = figures(results, args.docs / "figures", args.out)
     (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced))
     table = headline(results)

@@ -7,7 +7,7 @@ The step is `graphmodel.models.online.OnlineGraphStep`; its inputs are the frame
 reads (pedestrian (P, Dp), context (P, Dc), objects (P, N, Do), spatial (P, N, 8), object_mask
 (P, N) bool, context_spatial (P, 8), object_class (P, N) int64, as the model uses them), `row` (P,)
 int64 (the pedestrian's row: 0 at its first frame), `state` (P, C, G, H) float32 and, with box
-motion, `box_history` (P, 15, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
+motion, `box_history` (P, L, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
 `next_state` (and `next_box_history`). P may be any number; N is the run's object slots.
 """
 

@@ -19,6 +19,7 @@ from stipgraph.graphmodel.models.layers import (
     boxes_from_spatial,
     build_adjacency,
     build_full_adjacency,
+    ego_motion,
     pairwise_spatial,
     switching_logits,
 )
@@ -362,3 +363,48 @@ def test_box_motion_measures_the_approach_to_the_centre_line():
     assert motion[0, 0, 4:].abs().max() == 0  # the first frame has no history
     model = model_of(box_motion=True)
     assert model.embed_pedestrian[0].in_features == 6 + 4 + 4 * 3
+
+
+def _boxes_of(centre_x: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """(T, 4) pixel boxes of a 1000 x 500 image, feet on one line, width 0.4 of the height."""
+    return np.stack([centre_x - 0.2 * heights, 400.0 - heights, centre_x + 0.2 * heights,
+                     np.full_like(heights, 400.0)], axis=1)
+
+
+def test_ego_motion_removes_the_drift_of_a_standing_pedestrian_and_measures_a_walker():
+    width, height, frames = 1000.0, 500.0, 40
+    growth = np.exp(np.linspace(0.0, 0.6, frames))  # the car approaches: the box grows
+    heights = 80.0 * growth
+    standing = 500.0 + (200.0 - 500.0) * growth  # left of centre, drifting outward as a fixed point does
+    spatial = context_spatial_vectors(_boxes_of(standing, heights), width, height)
+    still = ego_motion(torch.as_tensor(spatial)[None])
+    assert still.shape == (1, frames, 3 * 5 + 3)
+    assert float(still[0, :, :15].abs().max()) < 0.02  # no walking speed left, though the box moved 180 px
+    walker_heights = np.full(frames, 100.0)
+    walker = 300.0 + 5.0 * np.arange(frames)  # no ego motion; walks right (toward the centre) 5 px a frame
+    moving = ego_motion(torch.as_tensor(context_spatial_vectors(_boxes_of(walker, walker_heights), width, height))[None])
+    speed = (5.0 / width) / (100.0 / height) * 30.0  # per second: image widths per box height (image fraction)
+    np.testing.assert_allclose(moving[0, 30:, 0].numpy(), np.arcsinh(speed), rtol=1e-4)  # lag 1
+    np.testing.assert_allclose(moving[0, 30:, 1].numpy(), np.arcsinh(speed), rtol=1e-4)  # toward the centre line
+    np.testing.assert_allclose(moving[0, 30:, 12].numpy(), np.arcsinh(speed), rtol=1e-4)  # lag 29
+    np.testing.assert_allclose(moving[0, :, 15].numpy(), np.arcsinh(speed / 30.0 * np.arange(frames)), rtol=1e-4)  # summed
+    padded = torch.cat([torch.as_tensor(spatial)[None, :1].expand(-1, 7, -1), torch.as_tensor(spatial)[None]], dim=1)
+    torch.testing.assert_close(ego_motion(padded)[:, 7:], still)  # a repeated first frame adds nothing
+    model = model_of(ego_motion=True, pedestrian_skip=True)
+    assert model.embed_pedestrian[0].in_features == 6 + 18
+    assert model.aggregate_gru.input_size == 3 * model.config.hidden_size
+
+
+def test_neighbour_dropout_hides_the_whole_neighbourhood_in_training_only():
+    model = model_of(neighbour_dropout=0.999999, dropout=0.0)
+    data = inputs()
+    other = dict(data, objects=data["objects"] + 5.0, context=data["context"] - 3.0, spatial=data["spatial"] * 2)
+    model.train()
+    torch.manual_seed(3)
+    alone = model(**data)["future_logits"]
+    torch.manual_seed(3)
+    torch.testing.assert_close(model(**other)["future_logits"], alone)  # neighbours unseen
+    model.eval()
+    assert not torch.allclose(outputs(model, data)["future_logits"], outputs(model, other)["future_logits"])
+    with pytest.raises(ValueError, match="neighbour_dropout"):
+        config(neighbour_dropout=1.0)

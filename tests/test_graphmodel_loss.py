@@ -91,3 +91,21 @@ def test_teacher_loss_trains_each_branch_on_its_own_windows():
     torch.testing.assert_close(loss.detach(), expected)
     mixed = loss_of(onset_weight=1.0, switching_loss="mixed")(outputs(switching=True), data)
     assert not math.isclose(mixed.item(), expected.item())
+
+
+def test_teacher_loss_trains_the_start_branch_of_a_window_whose_last_state_is_unknown():
+    data = batch(last_observed=(0, 0, 1, 1))
+    data["observed_mask"][3, -1] = False  # a bystander of the benchmark's all set: no behaviour label
+    out = outputs(switching=True)
+    loss = loss_of(onset_weight=1.0, switching_loss="teacher")(out, data)
+    loss.backward()
+    grad = out["hazard_logits"].grad
+    assert grad[3, :, 0].abs().sum() > 0 and grad[3, :, 1].abs().sum() == 0  # as not crossing: start branch
+    assert out["now_logits"].grad[3].abs().sum() == 0  # the now logit has no label to learn
+    started, stayed = switching_branch_logits(out["hazard_logits"].detach())
+    now = out["now_logits"].detach().squeeze(-1)
+    onset = torch.tensor([0, 1, 3])
+    expected = (F.binary_cross_entropy_with_logits(started[onset], data["future"][onset])
+                + F.binary_cross_entropy_with_logits(stayed[2:3], data["future"][2:3])
+                + F.binary_cross_entropy_with_logits(now[:3], data["observed"][:3, -1]))
+    torch.testing.assert_close(loss.detach(), expected)

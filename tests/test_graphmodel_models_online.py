@@ -61,7 +61,11 @@ VARIANTS = [
     {"features": "with_object_class", "n_object_classes": 3},
     {"future_head": "switching"},
     {"box_motion": True},
+    {"ego_motion": True},
+    {"pedestrian_skip": True},
+    {"ego_motion": True, "box_motion": True, "pedestrian_skip": True, "future_head": "switching"},
     {"model": "concat"},
+    {"model": "concat", "ego_motion": True},
     {"model": "concat", "box_motion": True, "future_head": "switching"},
 ]
 

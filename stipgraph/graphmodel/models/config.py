@@ -85,7 +85,10 @@ class ModelConfig:
     cnn_kernel: int = 3  # cnn1d: kernel size in frames
     future_head: str = "gru"  # gru: one logit per prediction-GRU step; switching: see below
     box_motion: bool = False  # True: derived box motion (model.box_motion) joins the pedestrian input
+    ego_motion: bool = False  # True: ego-compensated lateral motion (layers.ego_motion) joins the pedestrian input
+    pedestrian_skip: bool = False  # True: the pedestrian's pre-graph state joins the aggregating GRU's input
     node_dropout: float = 0.0  # training only: each object node of a window is dropped with this probability
+    neighbour_dropout: float = 0.0  # training only: a window's context node and objects all dropped with this probability
     input_noise: float = 0.0  # training only: std of Gaussian noise on the standardised inputs
 
     def __post_init__(self) -> None:
@@ -105,8 +108,11 @@ class ModelConfig:
         check_choice("future_head", self.future_head, FUTURE_HEADS)
         if self.future_head == "switching" and (self.model not in ("graph", "concat") or not self.temporal):
             raise ValueError("future_head switching needs model graph or concat with temporal on")
-        if not 0.0 <= self.node_dropout < 1.0 or self.input_noise < 0 or not 0.0 <= self.dropout < 1.0:
-            raise ValueError("node_dropout and dropout must be in [0, 1), input_noise >= 0")
+        if (not 0.0 <= self.node_dropout < 1.0 or self.input_noise < 0 or not 0.0 <= self.dropout < 1.0
+                or not 0.0 <= self.neighbour_dropout < 1.0):
+            raise ValueError("node_dropout, neighbour_dropout and dropout must be in [0, 1), input_noise >= 0")
+        if (self.ego_motion or self.pedestrian_skip) and self.model not in ("graph", "concat"):
+            raise ValueError("ego_motion and pedestrian_skip need model graph or concat")
         if self.cnn_layers < 1 or self.cnn_kernel < 1:
             raise ValueError("cnn_layers and cnn_kernel must be positive")
 

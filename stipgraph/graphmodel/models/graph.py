@@ -19,6 +19,7 @@ from torch.nn import functional as F
 from stipgraph.graphmodel.models.config import ModelConfig
 from stipgraph.graphmodel.models.layers import (
     BOX_MOTION_LAGS,
+    EGO_MOTION_DIM,
     SWITCH_BIAS,
     StandardisedModel,
     box_motion,
@@ -26,6 +27,7 @@ from stipgraph.graphmodel.models.layers import (
     build_adjacency,
     build_full_adjacency,
     check_horizon,
+    ego_motion,
     masked_pool,
     normalise_adjacency,
     pairwise_spatial,
@@ -57,7 +59,7 @@ class GraphIntentModel(StandardisedModel):
         self.uses_context = config.features != "pedestrian_only"  # a context node
         self.has_edges = self.has_graph and self.uses_context and config.graph_layers > 0
         self.uses_objects = self.uses_context and (self.has_edges or config.model == "concat" or config.context_gru)
-        motion = 4 + 4 * len(BOX_MOTION_LAGS) if config.box_motion else 0
+        motion = (4 + 4 * len(BOX_MOTION_LAGS) if config.box_motion else 0) + (EGO_MOTION_DIM if config.ego_motion else 0)
         self.embed_pedestrian = nn.Sequential(nn.Linear(config.pedestrian_dim + motion, hidden), nn.ReLU())
         if self.uses_context:
             self.embed_context = nn.Sequential(nn.Linear(config.context_dim, hidden), nn.ReLU())
@@ -77,7 +79,7 @@ class GraphIntentModel(StandardisedModel):
         for weight in self.graph_weights:
             nn.init.xavier_uniform_(weight)
         self.dropout = nn.Dropout(config.dropout)
-        width = hidden * (1 + int(self.uses_context) + int(config.context_gru))
+        width = hidden * (1 + int(self.uses_context) + int(config.context_gru) + int(config.pedestrian_skip))
         if config.temporal:
             self.aggregate_gru = nn.GRU(width, hidden, batch_first=True)
         else:
@@ -153,14 +155,21 @@ class GraphIntentModel(StandardisedModel):
         pedestrian = self._noisy(self._standardise("pedestrian", pedestrian))  # (B, T, Dp)
         if config.box_motion:
             pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
+        if config.ego_motion:
+            pedestrian = torch.cat([pedestrian, ego_motion(context_spatial)], dim=-1)
         pedestrian_state = self._temporal("pedestrian_gru", self.embed_pedestrian(pedestrian))  # (B, T, H)
         out: dict[str, torch.Tensor] = {}
         nodes = [pedestrian_state.unsqueeze(2)]  # node rows of X: (B, T, 1, H) each, objects (B, T, N, H)
         adjacency = None
         if self.uses_context:
             context_input = self.embed_context(self._noisy(self._standardise("context", context)))  # (B, T, H)
+        alone = None  # training only: windows whose whole neighbourhood (context node and objects) is dropped
+        if self.training and config.neighbour_dropout > 0 and self.uses_context:
+            alone = torch.rand(pedestrian.shape[0], device=pedestrian.device) < config.neighbour_dropout  # (B,)
         if self.uses_objects:
             mask = object_mask.bool()
+            if alone is not None:
+                mask = mask & ~alone[:, None, None]
             if self.training and config.node_dropout > 0:  # drop whole object nodes of whole windows
                 keep = torch.rand(mask.shape[0], 1, mask.shape[2], device=mask.device) >= config.node_dropout
                 mask = mask & keep  # (B, T, N)
@@ -179,6 +188,8 @@ class GraphIntentModel(StandardisedModel):
                 context_input = context_input + self.embed_union(union)  # (B, T, H)
         if self.uses_context:
             context_state = self._temporal("context_gru", context_input)  # (B, T, H)
+            if alone is not None:
+                context_state = context_state * (~alone).to(context_state.dtype)[:, None, None]
             nodes.append(context_state.unsqueeze(2))
         if self.uses_objects:
             nodes.append(object_state)
@@ -189,6 +200,8 @@ class GraphIntentModel(StandardisedModel):
             object_weights = self._edge_function(keys, std_spatial, values) * mask.to(objects.dtype)  # (B, T, N)
             context_weight = self._edge_function(pedestrian_state, self._standardise(
                 "context_spatial", context_spatial), F.relu(self.edge_context(context_state)))  # (B, T)
+            if alone is not None:
+                context_weight = context_weight * (~alone).to(context_weight.dtype)[:, None]
             edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (B, T, N+1)
             out["edge_weights"] = edge_weights
             if config.graph_type == "fully_connected":
@@ -209,6 +222,8 @@ class GraphIntentModel(StandardisedModel):
         if config.context_gru:
             refined_objects, _ = masked_pool(nodes[:, :, 2:], mask_f)  # (B, T, H)
             parts.append(self.extra_context_gru(refined_objects)[0])
+        if config.pedestrian_skip:  # the pedestrian's own state, undiluted by its neighbours
+            parts.append(pedestrian_state)
         refined = self.dropout(torch.cat(parts, dim=-1))  # (B, T, width)
 
         if config.temporal:

@@ -32,9 +32,11 @@ from torch.nn import functional as F
 from stipgraph.graphmodel.models.graph import GraphIntentModel
 from stipgraph.graphmodel.models.layers import (
     BOX_MOTION_LAGS,
+    EGO_MOTION_LAGS,
     box_motion,
     build_adjacency,
     build_full_adjacency,
+    ego_motion,
     masked_pool,
     normalise_adjacency,
     switching_logits,
@@ -122,7 +124,8 @@ class OnlineGraphStep(nn.Module):
 
     `forward` takes the frame inputs named by `input_names` (FRAME_INPUTS the model reads, then
     `row` (P,) int64: the pedestrian's row, 0 at its first frame, `state` (P, C, G, H) and, with
-    box motion, `box_history` (P, 15, 8): the context_spatial rows before this one) and returns
+    box or ego motion, `box_history` (P, L, 8): the L context_spatial rows before this one, L = 15
+    for box motion, max(29, T - 1) with ego motion) and returns
     `future_logits` (P, K), `complete` (P,) bool, the next `state` (and `box_history`). Rows 0
     need no particular state: the step zeroes what a new window needs.
     """
@@ -141,7 +144,10 @@ class OnlineGraphStep(nn.Module):
         self.hidden = int(self.config.hidden_size)
         self.grus = tuple(name for name in RECURRENT_GRUS if hasattr(model, name))
         self.history = max(BOX_MOTION_LAGS) if self.config.box_motion else 0
-        uses = ["pedestrian", "context_spatial"] if self.config.box_motion or model.has_edges else ["pedestrian"]
+        if self.config.ego_motion:  # its lags, and its sums from the window's first row
+            self.history = max(self.history, max(EGO_MOTION_LAGS), self.obs_frames - 1)
+        motion = self.config.box_motion or self.config.ego_motion
+        uses = ["pedestrian", "context_spatial"] if motion or model.has_edges else ["pedestrian"]
         if model.uses_context:
             uses.append("context")
         if model.uses_objects:
@@ -158,7 +164,7 @@ class OnlineGraphStep(nn.Module):
         return torch.zeros(count, self.chains, len(self.grus), self.hidden)
 
     def initial_box_history(self, count: int) -> torch.Tensor:
-        """Box histories (count, 15, 8) of `count` new pedestrians (overwritten at their row 0)."""
+        """Box histories (count, L, 8) of `count` new pedestrians (overwritten at their row 0)."""
         return torch.zeros(count, self.history, 8)
 
     def example_inputs(self, count: int, objects: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -207,8 +213,8 @@ class OnlineGraphStep(nn.Module):
 
     def _pedestrian_input(self, pedestrian: torch.Tensor, context_spatial: torch.Tensor, history: torch.Tensor,
                           age: torch.Tensor) -> torch.Tensor:
-        """The embedded pedestrian node input: (P, 1, H), or (P, C, H) with box motion (each chain's own
-        window start decides which earlier rows its motion reads)."""
+        """The embedded pedestrian node input: (P, 1, H), or (P, C, H) with box or ego motion (each chain's
+        own window start decides which earlier rows its motion reads)."""
         model = self.model
         standard = model._standardise("pedestrian", pedestrian)  # (P, Dp)
         if not self.history:
@@ -220,8 +226,13 @@ class OnlineGraphStep(nn.Module):
         index = torch.maximum(positions.view(1, 1, -1), first)  # (P, C, L + 1): rows before it repeat it
         window = torch.gather(rows.unsqueeze(1).expand(-1, self.chains, -1, -1), 2,
                               index.unsqueeze(-1).expand(-1, -1, -1, 8))  # (P, C, L + 1, 8)
-        motion = box_motion(window.flatten(0, 1))[:, -1].view(rows.shape[0], self.chains, -1)  # (P, C, 4 + 4 * lags)
-        joined = torch.cat([standard.unsqueeze(1).expand(-1, self.chains, -1), motion], dim=-1)
+        window = window.flatten(0, 1)  # (P C, L + 1, 8)
+        motion = [standard.unsqueeze(1).expand(-1, self.chains, -1)]
+        if self.config.box_motion:
+            motion.append(box_motion(window)[:, -1].view(rows.shape[0], self.chains, -1))  # (P, C, 4 + 4 * lags)
+        if self.config.ego_motion:
+            motion.append(ego_motion(window)[:, -1].view(rows.shape[0], self.chains, -1))  # (P, C, 3 * lags + 3)
+        joined = torch.cat(motion, dim=-1)
         return model.embed_pedestrian(joined)
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -278,6 +289,8 @@ class OnlineGraphStep(nn.Module):
                                                  _input_gates(model.extra_context_gru, refined_objects),
                                                  hidden["extra_context_gru"])
             parts.append(new["extra_context_gru"])
+        if config.pedestrian_skip:
+            parts.append(pedestrian_state.expand(-1, self.chains, -1))
         refined = torch.cat(parts, dim=-1)  # (P, C, width)
         aggregated = _gru_cell(model.aggregate_gru, _input_gates(model.aggregate_gru, refined), hidden["aggregate_gru"])
         new["aggregate_gru"] = aggregated

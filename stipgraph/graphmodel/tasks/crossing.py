@@ -101,13 +101,14 @@ class WindowLoss:
 
     def _teacher_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Switching head trained branch by branch: the start branch on windows not crossing at the
-        last observed frame, the stay branch on those crossing, the now logit on that frame's label
-        (windows whose last label is unknown train neither branch)."""
+        last observed frame, the stay branch on those crossing, the now logit on that frame's label.
+        A window whose last label is unknown (a bystander of the benchmark's `all` set) counts as
+        not crossing, as in `boosted_switching`: it trains the start branch, not the now logit."""
         future = batch["future"]
         started, stayed = switching_branch_logits(out["hazard_logits"][:, : future.shape[1]])
         last, known = batch["observed"][:, -1], batch["observed_mask"][:, -1]  # (B,)
-        onset = (known & (last == 0))[:, None].expand_as(future)
         crossing = (known & (last == 1))[:, None].expand_as(future)
+        onset = ~crossing
         loss = masked_bce(started, future, onset, self.future_pos) + masked_bce(stayed, future, crossing, None)
         return loss + masked_bce(out["now_logits"].squeeze(-1), last, known, self.observed_pos)
 
