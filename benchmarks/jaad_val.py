@@ -1,7 +1,8 @@
 """JAAD annotations -> geometry cache -> one training run per protocol -> val metrics as JSON and Markdown.
 
 Runs the same `stipgraph` commands the README shows, one after another, and collects the
-val figures so the README's table and docs/results.md can be regenerated with one command each:
+val figures so docs/val_results.md can be regenerated with one command each (`--recipe paper`: the
+paper's network as published and the config defaults, as these figures were made):
 
     .venv/bin/python benchmarks/jaad_val.py --out out/jaad_val
     .venv/bin/python benchmarks/jaad_val.py --out out/jaad_val --suite all --keep
@@ -126,7 +127,8 @@ def main() -> None:
             results[name] = json.loads(json_out.read_text())
             continue
         begin = time.perf_counter()
-        stipgraph("train", "--cache", str(cache), "--out", str(run_dir), "--seed", str(args.seed), *options,
+        stipgraph("train", "--cache", str(cache), "--out", str(run_dir), "--seed", str(args.seed), "--recipe", "paper",
+                  *options,
                   *args.extra)
         stipgraph("eval", "--cache", str(cache), "--checkpoint", str(run_dir), "--split", "val",
                   "--json", str(json_out))

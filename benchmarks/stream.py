@@ -27,9 +27,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stipgraph.graphmodel.models.config import ModelConfig  # noqa: E402
+from stipgraph.graphmodel.models.config import ModelConfig, settable_fields  # noqa: E402
 from stipgraph.graphmodel.models.graph import GraphIntentModel  # noqa: E402
 from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
+from stipgraph.graphmodel.recipes import recipe_settings  # noqa: E402
 
 DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
 """JAAD geometry mode's pedestrian, context and object feature widths."""
@@ -55,8 +56,12 @@ def build(args: argparse.Namespace) -> GraphIntentModel:
             raise SystemExit(f"{args.checkpoint} is not a neural run")
         return run.network.eval()
     torch.manual_seed(0)
-    config = ModelConfig(**DIMS, hidden_size=args.hidden, edge_dim=args.edge, horizon_frames=args.horizon,
-                         box_motion=args.box_motion)
+    settable = set(settable_fields(ModelConfig))
+    architecture = {name: value for name, value in recipe_settings(args.recipe, "graph", "paper").items()
+                    if name in settable}
+    given = {"hidden_size": args.hidden, "edge_dim": args.edge, "box_motion": args.box_motion or None}
+    architecture.update({name: value for name, value in given.items() if value is not None})
+    config = ModelConfig(**DIMS, **architecture, horizon_frames=args.horizon)
     return GraphIntentModel(config).eval()
 
 
@@ -129,8 +134,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pedestrians", type=int, nargs="+", default=[1, 10, 30])
     parser.add_argument("--objects", type=int, default=10, help="object slots per pedestrian, all filled")
-    parser.add_argument("--hidden", type=int, default=64, help="hidden size (ModelConfig default 64)")
-    parser.add_argument("--edge", type=int, default=32, help="edge_dim (ModelConfig default 32)")
+    parser.add_argument("--recipe", default="cv", choices=("cv", "paper"),
+                        help="the network of `stipgraph train`'s recipe under the paper protocol (cv: hidden size 32, "
+                             "edge dim 16, switching head, box and ego motion, pedestrian skip; paper: the paper's, "
+                             "hidden size 64, edge dim 32)")
+    parser.add_argument("--hidden", type=int, default=None, help="hidden size [default: the recipe's]")
+    parser.add_argument("--edge", type=int, default=None, help="edge_dim [default: the recipe's]")
     parser.add_argument("--obs", type=int, default=30, help="observed frames T")
     parser.add_argument("--horizon", type=int, default=30, help="future frames K")
     parser.add_argument("--stride", type=int, default=1, help="window start every STRIDE rows: T/STRIDE chains")
@@ -140,7 +149,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all variants")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
-    parser.add_argument("--report", default="eager", choices=VARIANTS, help="the variant `latency_ms` shows")
+    parser.add_argument("--report", default="torchscript", choices=VARIANTS, help="the variant `latency_ms` shows")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -173,7 +182,9 @@ def main() -> None:
         "settings": {"hidden_size": config.hidden_size, "edge_dim": config.edge_dim, "graph_layers": config.graph_layers,
                      "obs_frames": args.obs, "horizon_frames": config.horizon_frames, "stride": args.stride,
                      "chains_per_pedestrian": chains, "objects_per_pedestrian": args.objects,
-                     "box_motion": config.box_motion, "model": config.model, "threads": torch.get_num_threads(),
+                     "box_motion": config.box_motion, "ego_motion": config.ego_motion,
+                     "future_head": config.future_head, "pedestrian_skip": config.pedestrian_skip,
+                     "recipe": None if args.checkpoint else args.recipe, "model": config.model, "threads": torch.get_num_threads(),
                      "checkpoint": args.checkpoint, "steps_per_point": args.steps * args.rounds},
         "machine": {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "torch": torch.__version__,
                     "cpu_capability": torch.backends.cpu.get_cpu_capability(),

@@ -13,7 +13,8 @@ def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, 
     from stipgraph.extract.config import FeaturesConfig
     from stipgraph.extract.run import run_features
     from stipgraph.graphmodel import evaluate, train
-    from stipgraph.graphmodel.config import CrossingTrainConfig, EvalConfig
+    from stipgraph.graphmodel.config import EvalConfig
+    from stipgraph.graphmodel.options import train_config
 
     out = Path(out)
     root = unpack_bundled_jaad(out)
@@ -25,7 +26,7 @@ def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, 
     options: dict[str, Any] = {"cache": cache, "out": run_dir, "protocol": "paper", "horizon_frames": 30}
     if epochs is not None:
         options["epochs"] = epochs
-    train.run(CrossingTrainConfig(**options))
+    train.run(train_config(recipe="cv", **options))  # the graph model as `stipgraph train` makes it
     metrics = evaluate.run(EvalConfig(cache=cache, checkpoint=run_dir, split="val", json_out=out / "val_paper_h30.json"))
     results.append(("paper protocol, observe 30 frames, predict 30 (the 29 default-split val videos)", metrics))
     return results

@@ -15,14 +15,13 @@ from stipgraph.graphmodel.config import CrossingTrainConfig, aux_loss_weights
 from stipgraph.graphmodel.models.config import ModelConfig, architecture_config
 from stipgraph.graphmodel.models.graph import CONTRACT_KEYS, GraphIntentModel
 from stipgraph.graphmodel.models.layers import (
-    box_motion,
     boxes_from_spatial,
     build_adjacency,
     build_full_adjacency,
-    ego_motion,
     pairwise_spatial,
     switching_logits,
 )
+from stipgraph.graphmodel.models.motion import box_motion, ego_motion
 from stipgraph.graphmodel.options import train_config
 from stipgraph.graphmodel.rundir import initialise_from
 from stipgraph.protocols import AUX_NAMES

@@ -170,6 +170,12 @@ def test_final_run_on_train_and_val_takes_the_cv_settings_and_temperature(cross_
     assert calibration["fitted_on"] == "cv" and calibration["temperature"] == result["calibration"]["temperature"]
     scored = evaluate.run(EvalConfig(cache=split_cache, checkpoint=final, split="test", bootstrap=50))
     assert scored["temperature"] == calibration["temperature"] and scored["ci95"]["accuracy_mean"]["ci95"]
+    printed = runner.invoke(main, ["eval", "--cache", str(split_cache), "--checkpoint", str(final), "--split", "test",
+                                   "--bootstrap", "40"])
+    assert printed.exit_code == 0 and "95% interval" in printed.output, printed.output
+    bare = runner.invoke(main, ["eval", "--cache", str(split_cache), "--checkpoint", str(final), "--split", "test",
+                                "--bootstrap", "0"])
+    assert bare.exit_code == 0 and "95% interval" not in bare.output, bare.output
     refused = runner.invoke(main, ["train", "--cache", str(split_cache), "--out", str(tmp_path / "x"), "--from-cv",
                                    str(folder / "cv.json"), "--lr", "0.1"])
     assert refused.exit_code == 2 and "drop --lr" in refused.output

@@ -45,7 +45,8 @@ def torchrun(cache: Path, out: Path, *extra: str, env: dict[str, str] | None = N
     """`torchrun --standalone --nproc-per-node 2 -m stipgraph train ...` with OPTIONS (the same interpreter)."""
     flags = [str(part) for flag, value in OPTIONS.values() for part in (flag, value)]
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-               "-m", "stipgraph", "train", "--cache", str(cache), "--out", str(out), *flags, *extra]
+               "-m", "stipgraph", "train", "--recipe", "paper", "--cache", str(cache), "--out", str(out), *flags,
+               *extra]
     environ = dict(os.environ, OMP_NUM_THREADS="1", **(env or {}))
     if not wait:
         return subprocess.Popen(command, env=environ, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -97,6 +97,15 @@ def test_same_seed_same_metrics(tiny_cache, tmp_path):
     assert drop(other["history"]) != drop(first["history"])
 
 
+def test_denser_training_windows_leave_the_val_windows_alone(tiny_cache, tmp_path):
+    sparse = train.run(small_config(tiny_cache, tmp_path / "sparse", epochs=1))
+    dense = train.run(small_config(tiny_cache, tmp_path / "dense", epochs=1, train_stride_frames=2))
+    assert dense["train_windows"] >= 4 * sparse["train_windows"]  # stride 10 -> 2: about five times the windows
+    assert dense["val"]["samples"] == sparse["val"]["samples"]
+    with pytest.raises(InputError, match="train_stride_frames"):
+        train.run(small_config(tiny_cache, tmp_path / "x", train_stride_frames=0))
+
+
 def test_benchmark_protocol_trains(tiny_cache, tmp_path):
     summary = train.run(small_config(tiny_cache, tmp_path, protocol="benchmark", obs_frames=None, subset="all",
                                      epochs=1))

@@ -46,10 +46,14 @@ def _settings_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--resident-mb", type=click.FloatRange(0), default=None,
                      help="Hold a split's track arrays in memory when they fit in this many MB, else stream "
                           "them from the cache within it (0: always hold) [default: 1024]."),
+        click.option("--recipe", type=click.Choice(["cv", "paper"]), default="cv", show_default=True,
+                     help="Settings not given otherwise: cv, those chosen by cross-validation for the model and "
+                          "protocol (docs/results.md; the graph model's switching head, motion inputs and "
+                          "regularisation); paper, the paper's network as published."),
         click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
                      help="Any other training setting, or a setting of the model, e.g. "
                           "--set graph_type=fully_connected "
-                          "--set pedestrian_gru=false (repeatable; see docs/results.md for the switches)."),
+                          "--set pedestrian_gru=false (repeatable; see docs/val_results.md for the switches)."),
         click.option("--trapezoid", default=None, metavar="X1,Y1,...,X4,Y4",
                      help="Location model: the image region the car covers, 4 normalised corners "
                           "[default: the bottom-centre road region]."),
@@ -167,6 +171,8 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
               help="Write a reliability diagram (before/after temperature scaling fitted on val) as PNG.")
 @click.option("--resident-mb", type=click.FloatRange(0), default=None,
               help="Memory budget for track arrays; larger splits stream from the cache [default: 1024].")
+@click.option("--bootstrap", type=click.IntRange(0), default=None,
+              help="Draws of the video bootstrap behind each 95% interval (0: no intervals) [default: 1000].")
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""

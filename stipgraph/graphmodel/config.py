@@ -96,6 +96,7 @@ class TrainConfig:
     obs_frames: int | None = None  # None: the protocol's default (DEFAULT_OBS_FRAMES)
     horizon_frames: int = 30  # K future frames (the benchmark protocol predicts one label: K = 1)
     stride_frames: int = 10  # between window starts
+    train_stride_frames: int | None = None  # the training windows' stride alone (None: stride_frames); denser data
     seed: int = 0
     epochs: int = 15
     batch_size: int = 64
@@ -131,6 +132,8 @@ class TrainConfig:
         obs = DEFAULT_OBS_FRAMES[self.protocol_name] if self.obs_frames is None else self.obs_frames
         for name, value in (("obs_frames", obs), ("horizon_frames", self.horizon_frames),
                             ("stride_frames", self.stride_frames), ("epochs", self.epochs),
+                            ("train_stride_frames", self.stride_frames if self.train_stride_frames is None
+                             else self.train_stride_frames),
                             ("batch_size", self.batch_size)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive whole number, not {value!r}")

@@ -13,6 +13,7 @@ from stipgraph.errors import InputError
 from stipgraph.graphmodel import registry
 from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.models.config import settable_fields
+from stipgraph.graphmodel.recipes import recipe_settings
 from stipgraph.graphmodel.tasks.location_windows import parse_trapezoid
 
 NOT_SETTABLE = frozenset({"cache", "out", "resume", "progress", "model", "architecture"})
@@ -71,16 +72,25 @@ def parse_overrides(items: Sequence[str], model: str, given: set[str]) -> dict[s
     return parsed
 
 
-def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = None, **options: Any) -> TrainConfig:
+def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = None, recipe: str = "paper",
+                 **options: Any) -> TrainConfig:
     """The training config of `options["model"]` (default graph): training names become fields of its
     task's config class, the model's settings go to `architecture`, and `overrides` (`--set` items)
-    to either; None values are left to the defaults. `flags` maps option names to the command-line
-    flag to name in errors."""
+    to either; what neither gives comes from `recipe` (`recipes.RECIPES`, per protocol; "paper": the
+    config defaults), the rest from the defaults. `flags` maps option names to the command-line flag
+    to name in errors."""
     options = {key: value for key, value in options.items() if value is not None}
     model = options.setdefault("model", "graph")
     spec = registry.get(model)
     training, architecture_fields = _fields(spec)
     options.update(parse_overrides(overrides, model, set(options)))
+    protocol = (options.get("protocol") or _default(training["protocol"])) if "protocol" in training else None
+    given = set(options) | set(options.get("architecture") or {})
+    try:
+        chosen = recipe_settings(recipe, model, protocol) if protocol else {}
+    except ValueError as error:
+        raise InputError(f"--recipe: {error}") from None
+    options.update({name: value for name, value in chosen.items() if name not in given})
     if isinstance(options.get("trapezoid"), str):
         try:
             options["trapezoid"] = parse_trapezoid(options["trapezoid"])

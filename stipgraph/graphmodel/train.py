@@ -108,7 +108,8 @@ def load_data(spec: registry.ModelSpec, cfg: TrainConfig) -> Data:
     """The train (and, when held out, val) sample sets of a run; `cfg.videos` restricts both to those videos."""
     task = spec.task
     with open_cache(cfg.cache) as cache:
-        train_set = task.sample_set(cache, cfg.train_splits, cfg, cfg.videos)
+        dense = dataclasses.replace(cfg, stride_frames=cfg.train_stride_frames) if cfg.train_stride_frames else cfg
+        train_set = task.sample_set(cache, cfg.train_splits, dense, cfg.videos)
         val_set = task.sample_set(cache, "val", cfg, cfg.videos) if cfg.selects_on_val else None
         return Data(train_set, val_set, cache.identity(), float(cache.fps), task.facts(cfg, train_set, cache),
                     task.run_facts(cfg, train_set, cache))

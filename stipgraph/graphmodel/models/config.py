@@ -88,7 +88,7 @@ class ModelConfig:
     ego_motion: bool = False  # True: ego-compensated lateral motion (layers.ego_motion) joins the pedestrian input
     pedestrian_skip: bool = False  # True: the pedestrian's pre-graph state joins the aggregating GRU's input
     node_dropout: float = 0.0  # training only: each object node of a window is dropped with this probability
-    neighbour_dropout: float = 0.0  # training only: a window's context node and objects all dropped with this probability
+    neighbour_dropout: float = 0.0  # training only: a window's context node and objects all dropped, this probability
     input_noise: float = 0.0  # training only: std of Gaussian noise on the standardised inputs
 
     def __post_init__(self) -> None:

@@ -18,21 +18,18 @@ from torch.nn import functional as F
 
 from stipgraph.graphmodel.models.config import ModelConfig
 from stipgraph.graphmodel.models.layers import (
-    BOX_MOTION_LAGS,
-    EGO_MOTION_DIM,
     SWITCH_BIAS,
     StandardisedModel,
-    box_motion,
     boxes_from_spatial,
     build_adjacency,
     build_full_adjacency,
     check_horizon,
-    ego_motion,
     masked_pool,
     normalise_adjacency,
     pairwise_spatial,
     switching_logits,
 )
+from stipgraph.graphmodel.models.motion import BOX_MOTION_DIM, EGO_MOTION_DIM, box_motion, ego_motion
 
 OUTPUT_KEYS = ("future_logits", "observed_logits", "aux_logits", "edge_weights")
 """What the graph model returns; `edge_weights` (B, T, N+1) only when it has a graph with objects."""
@@ -59,7 +56,7 @@ class GraphIntentModel(StandardisedModel):
         self.uses_context = config.features != "pedestrian_only"  # a context node
         self.has_edges = self.has_graph and self.uses_context and config.graph_layers > 0
         self.uses_objects = self.uses_context and (self.has_edges or config.model == "concat" or config.context_gru)
-        motion = (4 + 4 * len(BOX_MOTION_LAGS) if config.box_motion else 0) + (EGO_MOTION_DIM if config.ego_motion else 0)
+        motion = (BOX_MOTION_DIM if config.box_motion else 0) + (EGO_MOTION_DIM if config.ego_motion else 0)
         self.embed_pedestrian = nn.Sequential(nn.Linear(config.pedestrian_dim + motion, hidden), nn.ReLU())
         if self.uses_context:
             self.embed_context = nn.Sequential(nn.Linear(config.context_dim, hidden), nn.ReLU())

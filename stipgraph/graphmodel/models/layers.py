@@ -1,7 +1,6 @@
 """Tensor building blocks of the crossing networks: star and fully connected adjacencies (the paper's
 A, optionally row-normalised), pairwise spatial vectors, masked pooling, the two-state switching head's
-probabilities, box motion and ego-compensated lateral motion derived from the pedestrian's box, and
-the train-split standardisation every network shares."""
+probabilities, and the train-split standardisation every network shares."""
 
 from __future__ import annotations
 
@@ -17,14 +16,6 @@ SWITCH_BIAS = -4.0
 """Initial hazard logit of the switching head: about 2% of starting or stopping per frame."""
 SWITCH_EPSILON = 1e-5
 """Switching probabilities are clipped to [eps, 1 - eps] before they become logits."""
-BOX_MOTION_LAGS = (1, 5, 15)
-"""Frame lags of `box_motion`'s backward differences."""
-BOX_MOTION_FPS = 30.0
-"""Frames per second `box_motion` assumes when it turns per-frame changes into per-second ones."""
-EGO_MOTION_LAGS = (1, 5, 10, 20, 29)
-"""Frame lags of `ego_motion`'s speeds."""
-EGO_MOTION_DIM = 3 * len(EGO_MOTION_LAGS) + 3
-"""Columns of `ego_motion`."""
 
 
 def build_adjacency(edge_weights: torch.Tensor, object_mask: torch.Tensor) -> torch.Tensor:
@@ -136,68 +127,6 @@ def switching_branch_logits(hazard_logits: torch.Tensor) -> tuple[torch.Tensor, 
     started = (-torch.expm1(log_out)).clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
     stayed = log_in.exp().clamp(SWITCH_EPSILON, 1.0 - SWITCH_EPSILON)
     return torch.log(started) - torch.log1p(-started), torch.log(stayed) - torch.log1p(-stayed)
-
-
-def box_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = BOX_MOTION_LAGS) -> torch.Tensor:
-    """Motion of the pedestrian's box against the image centre line, (B, T, 8) -> (B, T, 4 + 4 * len(lags)).
-
-    From the raw `context_spatial` (so in any feature mode): the box's centre offset from the
-    image centre (x, y), log width and log height, then per lag L the per-second change (at
-    30 frames per second) over the last L frames of the x offset, of the log height, of the
-    distance |x offset| (negative: approaching the centre line, where the car drives) and of
-    the y offset. Frames before the window's first repeat it (zero motion).
-    """
-    image = torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=context_spatial.dtype, device=context_spatial.device)
-    box = image - context_spatial[..., :4]  # (B, T, 4)
-    offset = (box[..., :2] + box[..., 2:]) / 2 - 0.5  # (B, T, 2)
-    size = (box[..., 2:] - box[..., :2]).clamp(min=1e-3).log()  # (B, T, 2)
-    tracked = torch.stack([offset[..., 0], size[..., 1], offset[..., 0].abs(), offset[..., 1]], dim=-1)  # (B, T, 4)
-    columns = [offset, size]
-    for lag in lags:
-        earlier = torch.cat([tracked[:, :1].expand(-1, min(lag, tracked.shape[1]), -1), tracked[:, :-lag]], dim=1)
-        columns.append((tracked - earlier[:, : tracked.shape[1]]) * (BOX_MOTION_FPS / lag))
-    return torch.cat(columns, dim=-1)
-
-
-def _lagged(values: torch.Tensor, lag: int) -> torch.Tensor:
-    """values (B, T, ...) shifted `lag` frames later along T, the first frame repeated before the window."""
-    frames = values.shape[1]
-    return torch.cat([values[:, :1].expand(-1, min(lag, frames), *values.shape[2:]), values[:, : max(frames - lag, 0)]],
-                     dim=1)
-
-
-def ego_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = EGO_MOTION_LAGS) -> torch.Tensor:
-    """The pedestrian's own sideways motion, ego motion removed, (B, T, 8) -> (B, T, 3 * len(lags) + 3).
-
-    From the raw `context_spatial`. A car driving forward makes a standing pedestrian's box drift
-    from the image centre in proportion to its offset and to the box's growth, d cx = (cx - 1/2)
-    d log h; what remains, divided by the box height (a metric scale), is walking across the view.
-    Per lag L: that speed over the last L frames in heights per second (at 30 fps), its component
-    toward the image's vertical centre line and its size; then the frame steps of the same motion
-    summed from the window's first frame: net, toward the centre line, and in size. Frames before
-    the window's first repeat it (zero motion), as in `box_motion`, so a longer history of the same
-    window gives the same values (the online step relies on it). asinh: about linear at walking
-    speeds, logarithmic for the jitter of tiny boxes.
-    """
-    image = torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=context_spatial.dtype, device=context_spatial.device)
-    box = image - context_spatial[..., :4]  # (B, T, 4)
-    centre = (box[..., 0] + box[..., 2]) / 2  # (B, T)
-    height = (box[..., 3] - box[..., 1]).clamp(min=1e-3)
-    log_height, offset = height.log(), centre - 0.5
-    toward = -torch.sign(offset)  # (B, T): +1 for motion toward the centre line
-
-    def lateral(lag: int) -> torch.Tensor:  # (B, T): ego-compensated x change over the last `lag` frames, in heights
-        drift = (offset + _lagged(offset, lag)) / 2 * (log_height - _lagged(log_height, lag))
-        return (centre - _lagged(centre, lag) - drift) / height
-
-    columns = []
-    for lag in lags:
-        speed = lateral(lag) * (BOX_MOTION_FPS / lag)
-        columns += [speed, toward * speed, speed.abs()]
-    steps = lateral(1)
-    summed = steps.cumsum(1)
-    columns += [summed, toward * summed, steps.abs().cumsum(1)]
-    return torch.asinh(torch.stack(columns, dim=-1))
 
 
 def check_horizon(config: ModelConfig, horizon_frames: int | None) -> int:

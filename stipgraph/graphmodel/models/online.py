@@ -31,16 +31,13 @@ from torch.nn import functional as F
 
 from stipgraph.graphmodel.models.graph import GraphIntentModel
 from stipgraph.graphmodel.models.layers import (
-    BOX_MOTION_LAGS,
-    EGO_MOTION_LAGS,
-    box_motion,
     build_adjacency,
     build_full_adjacency,
-    ego_motion,
     masked_pool,
     normalise_adjacency,
     switching_logits,
 )
+from stipgraph.graphmodel.models.motion import BOX_MOTION_LAGS, EGO_MOTION_LAGS, chain_motion
 
 FRAME_INPUTS = ("pedestrian", "context", "objects", "spatial", "object_mask", "context_spatial", "object_class")
 """One frame of the model's INPUT_KEYS: (P, Dp), (P, Dc), (P, N, Do), (P, N, 8), (P, N) bool, (P, 8), (P, N) int64."""
@@ -220,19 +217,9 @@ class OnlineGraphStep(nn.Module):
         if not self.history:
             return model.embed_pedestrian(standard).unsqueeze(1)
         rows = torch.cat([history, context_spatial.unsqueeze(1)], dim=1)  # (P, L + 1, 8)
-        length = rows.shape[1]
-        positions = torch.arange(length, device=rows.device)
-        first = (length - 1 - age.clamp(max=length - 1)).unsqueeze(-1)  # (P, C, 1): the chain's first row
-        index = torch.maximum(positions.view(1, 1, -1), first)  # (P, C, L + 1): rows before it repeat it
-        window = torch.gather(rows.unsqueeze(1).expand(-1, self.chains, -1, -1), 2,
-                              index.unsqueeze(-1).expand(-1, -1, -1, 8))  # (P, C, L + 1, 8)
-        window = window.flatten(0, 1)  # (P C, L + 1, 8)
-        motion = [standard.unsqueeze(1).expand(-1, self.chains, -1)]
-        if self.config.box_motion:
-            motion.append(box_motion(window)[:, -1].view(rows.shape[0], self.chains, -1))  # (P, C, 4 + 4 * lags)
-        if self.config.ego_motion:
-            motion.append(ego_motion(window)[:, -1].view(rows.shape[0], self.chains, -1))  # (P, C, 3 * lags + 3)
-        joined = torch.cat(motion, dim=-1)
+        first = (rows.shape[1] - 1 - age.clamp(max=rows.shape[1] - 1)).long()  # (P, C): each chain's first row
+        motion = chain_motion(rows, first, self.config.box_motion, self.config.ego_motion)  # (P, C, columns)
+        joined = torch.cat([standard.unsqueeze(1).expand(-1, self.chains, -1), motion], dim=-1)
         return model.embed_pedestrian(joined)
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:

@@ -1,0 +1,33 @@
+"""Named settings of a model per protocol: `cv`, the settings chosen by grouped cross-validation over
+every labelled JAAD video (docs/results.md; the default of `train` and `cv`), and `paper`, the
+paper's network as published (the config classes' own defaults). Consumed by `options.train_config`,
+which fills in a recipe's settings the user did not give."""
+
+from __future__ import annotations
+
+from typing import Any
+
+RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    "cv": {
+        "graph": {
+            # the two-state head trained branch by branch, box and ego-compensated motion, the pedestrian's
+            # own state beside the graph's, neighbourhood dropout, a smaller and more regularised network
+            "paper": {"epochs": 8, "future_head": "switching", "switching_loss": "teacher", "ego_motion": True,
+                      "box_motion": True, "pedestrian_skip": True, "neighbour_dropout": 0.5, "hidden_size": 32,
+                      "edge_dim": 16, "dropout": 0.3, "weight_decay": 0.001, "input_noise": 0.1,
+                      "node_dropout": 0.2, "aux_weight": 1.0, "observed_weight": 2.0},
+            # the paper's network with box and ego-compensated motion
+            "benchmark": {"epochs": 15, "ego_motion": True, "box_motion": True},
+        },
+    },
+    "paper": {},
+}
+"""recipe -> model -> protocol -> settings (training fields and model switches alike)."""
+DEFAULT_RECIPE = "cv"
+
+
+def recipe_settings(recipe: str, model: str, protocol: str) -> dict[str, Any]:
+    """The settings `recipe` gives `model` under `protocol` (empty where it has none)."""
+    if recipe not in RECIPES:
+        raise ValueError(f"recipe must be one of {sorted(RECIPES)}, not {recipe!r}")
+    return dict(RECIPES[recipe].get(model, {}).get(protocol, {}))

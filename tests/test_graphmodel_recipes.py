@@ -1,0 +1,41 @@
+"""Recipes: the cross-validated settings fill what the user did not give, per model and protocol; the
+paper recipe is the config defaults; the command line names them."""
+
+from __future__ import annotations
+
+import pytest
+from click.testing import CliRunner
+
+from stipgraph.cli import main
+from stipgraph.errors import InputError
+from stipgraph.graphmodel.config import CrossingTrainConfig
+from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.recipes import RECIPES, recipe_settings
+
+
+def test_cv_recipe_fills_only_what_is_not_given():
+    chosen = train_config(recipe="cv", cache="c.h5", out="run")
+    paper_settings = RECIPES["cv"]["graph"]["paper"]
+    assert chosen.epochs == paper_settings["epochs"] and chosen.weight_decay == paper_settings["weight_decay"]
+    assert chosen.architecture["future_head"] == "switching" and chosen.architecture["ego_motion"] is True
+    given = train_config(["hidden_size=64", "future_head=gru"], recipe="cv", cache="c.h5", out="run", epochs=3)
+    assert given.epochs == 3 and given.architecture["hidden_size"] == 64 and given.architecture["future_head"] == "gru"
+    assert given.architecture["pedestrian_skip"] is True  # the rest of the recipe still applies
+    benchmark = train_config(recipe="cv", cache="c.h5", out="run", protocol="benchmark")
+    assert benchmark.architecture == {"ego_motion": True, "box_motion": True}
+    assert benchmark.epochs == RECIPES["cv"]["graph"]["benchmark"]["epochs"]
+
+
+def test_paper_recipe_and_other_models_keep_the_defaults():
+    defaults = CrossingTrainConfig(cache="c.h5", out="run")
+    paper = train_config(recipe="paper", cache="c.h5", out="run")
+    assert paper == defaults and paper.architecture == {}
+    assert train_config(recipe="cv", cache="c.h5", out="run", model="boosted").epochs == defaults.epochs
+    assert recipe_settings("cv", "concat", "paper") == {}
+    with pytest.raises(InputError, match="recipe"):
+        train_config(recipe="best", cache="c.h5", out="run")
+
+
+def test_train_help_names_the_recipes():
+    result = CliRunner().invoke(main, ["train", "--help"])
+    assert result.exit_code == 0 and "--recipe [cv|paper]" in result.output
