@@ -48,8 +48,11 @@ MODELS = {
     "boosted": ["--model", "boosted"],
     "concat": ["--model", "concat", "--epochs", "6"],
 }
-EXTRA = {"paper_h60_graph": ["--protocol", "paper", "--horizon", "60", *GRAPH_PAPER]}
-"""Runs beyond the table: the graph model at 60 frames, for the accuracy-per-future-frame figure."""
+EXTRA = {"paper_h60_graph": ["--protocol", "paper", "--horizon", "60", *GRAPH_PAPER],
+         "paper_h30_graph_paper_recipe": ["--protocol", "paper", "--horizon", "30", "--model", "graph", "--recipe",
+                                          "paper", "--epochs", "6"]}
+"""Runs beyond the headline table: the graph model at 60 frames, for the accuracy-per-future-frame figure, and
+the paper's own network (6 epochs) beside the recipe."""
 TITLES = {"paper_h30": "Paper protocol, observe 30 frames, predict 30", "paper_h60": "observe 30, predict 60",
           "paper_h90": "Paper protocol, observe 30 frames, predict 90", "benchmark_beh": "Benchmark protocol, JAAD_beh",
           "benchmark_all": "Benchmark protocol, JAAD_all"}
@@ -130,7 +133,8 @@ def headline(results: dict[str, dict[str, Any]]) -> str:
                     lines.append(f"| {TITLES[protocol]} | {name} | " + " | ".join(cell(result, key) for key in keys) + " |")
     bests = [f"{TITLES[protocol]}: **{best_model(results, protocol, keys[1])}**" for protocol, keys in HEADLINE.items()
              if best_model(results, protocol, keys[1])]
-    lines += ["", "Best by CV (highest pooled out-of-fold AUC): " + "; ".join(bests) + "."]
+    lines += ["", "Best by CV (the highest pooled out-of-fold AUC; under the benchmark protocol its AUC, the balanced "
+                  "accuracy): " + "; ".join(bests) + "."]
     return "\n".join(lines).strip()
 
 
@@ -193,9 +197,18 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "stipgraph cv --cache out/results/jaad_geometry.h5 --folds 5 --json out/results/cv/NAME.json OPTIONS",
         "```",
         "",
-        f"for every row, with the OPTIONS of its last column. The cross-validations took {seconds / 60:.0f} minutes in all on "
-        f"{platform.processor() or platform.machine()} ({platform.node()}), {_cores()} cores"
+        f"for every row, with the OPTIONS of its last column. The cross-validations' own wall times sum to {seconds / 60:.0f} minutes on "
+        f"{_cpu_model()}, {_cores()} cores"
         + (" (reduced test run)" if reduced else "") + ".",
+        "",
+        "The graph rows run the graph model with the settings of its default recipe (`--recipe cv`, "
+        "`stipgraph/graphmodel/recipes.py`), spelled out in their options. Those settings were chosen on these "
+        "same folds among a dozen variants of the graph model (epochs, the switching head and its loss, box and "
+        "ego-compensated motion, the pedestrian skip, neighbourhood and node dropout, network size, denser "
+        "training windows), so the graph rows carry a little selection optimism; every other model runs at its "
+        "defaults. Under the paper protocol the recipe is the two-state head trained branch by branch with "
+        "motion inputs and strong regularisation; under the benchmark protocol it is the paper's network with "
+        "the two motion inputs (the paper-protocol recipe did much worse on JAAD_beh).",
         "",
     ]
     for protocol in (*PROTOCOLS, "paper_h60"):
@@ -204,6 +217,16 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
     if written:
         parts += ["## Figures", ""] + [f"![{name}](figures/{name})" for name in written] + [""]
     return "\n".join(parts)
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _cores() -> int:
