@@ -33,7 +33,7 @@ features: install
 # Cross-validation of every model under every protocol -> docs/results.md, docs/figures/, README table.
 # Resumable: rerun after an interruption.
 results: install
-	$(BIN)/python benchmarks/results.py --out $(OUT)/results --docs docs --readme README.md
+	$(BIN)/python benchmarks/results.py --out $(OUT)/results --docs docs --readme README.md --jobs 2
 
 # Issue 13's benchmarks, each printing one JSON object (also kept in $(OUT)/bench/): streaming
 # (benchmarks/stream.py), one training epoch cached vs end to end, eval throughput on cached features.

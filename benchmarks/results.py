@@ -22,6 +22,7 @@ import re
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -252,6 +253,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--bootstrap", type=int, default=1000)
     parser.add_argument("--reduced", action="store_true", help="a small run for the tests: two models, tiny settings")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="cross-validations run at once, each its own process (2 on a 2-core machine: the small "
+                             "models use a core each better than two threads of one)")
     parser.add_argument("--only", default=None,
                         help="comma-separated run-name patterns (e.g. '*_boosted,paper_h30_*'): run just these, "
                              "write no documents")
@@ -261,21 +265,24 @@ def main(argv: list[str] | None = None) -> None:
     cache = args.cache or args.out / "jaad_geometry.h5"
     if args.cache is None and not cache.exists():
         stipgraph("features", "--dataset", "jaad", "--sample", "--out", str(cache), "--no-progress")
-    results, commands, seconds = {}, {}, {}
+    seconds: dict[str, float] = {}
     selected = runs(args.reduced)
     if args.only:
         patterns = args.only.split(",")
         selected = {name: options for name, options in selected.items()
                     if any(fnmatch.fnmatch(name, pattern) for pattern in patterns)}
-    for name, options in selected.items():
-        json_out = args.out / "cv" / f"{name}.json"
-        commands[name] = " ".join(options)
-        if not json_out.exists():
-            begin = time.perf_counter()
-            stipgraph("cv", "--cache", str(cache), "--json", str(json_out), "--folds", str(args.folds),
-                      "--bootstrap", str(args.bootstrap), "--no-progress", *options)
-            seconds[name] = round(time.perf_counter() - begin, 1)
-        results[name] = json.loads(json_out.read_text())
+    def cross_validate(name: str, options: list[str]) -> None:
+        begin = time.perf_counter()
+        stipgraph("cv", "--cache", str(cache), "--json", str(args.out / "cv" / f"{name}.json"), "--folds",
+                  str(args.folds), "--bootstrap", str(args.bootstrap), "--no-progress", *options)
+        seconds[name] = round(time.perf_counter() - begin, 1)
+
+    commands = {name: " ".join(options) for name, options in selected.items()}
+    todo = [(name, options) for name, options in selected.items() if not (args.out / "cv" / f"{name}.json").exists()]
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # each job is a `stipgraph cv` process of its own
+        for done in [pool.submit(cross_validate, name, options) for name, options in todo]:
+            done.result()
+    results = {name: json.loads((args.out / "cv" / f"{name}.json").read_text()) for name in selected}
     total = time.perf_counter() - started
     if args.only:
         print(json.dumps({"seconds": seconds, "total_seconds": round(total, 1)}, indent=2))

@@ -25,7 +25,7 @@ def test_reduced_results_write_the_docs_the_figures_and_the_readme_table(results
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n\n{results_script.README_START}\nold\n{results_script.README_END}\n\nrest\n")
     args = ["--out", str(tmp_path / "out"), "--docs", str(tmp_path / "docs"), "--readme", str(readme),
-            "--cache", str(tiny_cache), "--folds", "2", "--bootstrap", "30", "--reduced"]
+            "--cache", str(tiny_cache), "--folds", "2", "--bootstrap", "30", "--reduced", "--jobs", "2"]
     results_script.main(args)
     text = (tmp_path / "docs" / "results.md").read_text()
     assert "| graph |" in text and "| boosted |" in text and "[" in text and "cross-validation" in text
