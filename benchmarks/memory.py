@@ -38,17 +38,9 @@ import tracemalloc
 from pathlib import Path
 from typing import Any
 
+from machine import status_kb
+
 from stipgraph.sample_data import unpack_bundled_jaad
-
-
-def _status_kb(field: str) -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
 
 
 def _reset_peak_rss() -> bool:
@@ -69,7 +61,7 @@ class MemoryProbe:
 
     def __enter__(self) -> "MemoryProbe":
         self.reset = _reset_peak_rss()
-        self.baseline_kb = _status_kb("VmRSS") or 0
+        self.baseline_kb = status_kb("VmRSS") or 0
         self.maxrss_before_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         if self.trace:
             tracemalloc.start()
@@ -83,7 +75,7 @@ class MemoryProbe:
             tracemalloc.stop()
             self.result = {"tracemalloc_peak_mb": peak / 2**20, "traced_seconds": seconds}
             return
-        peak_kb = _status_kb("VmHWM") if self.reset else None
+        peak_kb = status_kb("VmHWM") if self.reset else None
         if peak_kb is None:
             peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         self.result = {
@@ -108,7 +100,7 @@ def child_extract(root: Path, out: Path, trace: bool) -> dict[str, Any]:
     original_assemble = extraction.assemble_cache
 
     def recording_assemble(*args: Any, **kwargs: Any) -> Any:
-        loop_peak_kb.append(_status_kb("VmHWM") or 0)
+        loop_peak_kb.append(status_kb("VmHWM") or 0)
         return original_assemble(*args, **kwargs)
 
     extraction.assemble_cache = recording_assemble

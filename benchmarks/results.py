@@ -17,7 +17,6 @@ import argparse
 import fnmatch
 import json
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -26,15 +25,27 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-GRAPH_PAPER = ["--model", "graph", "--epochs", "8", "--set", "future_head=switching", "--set", "switching_loss=teacher",
-               "--set", "ego_motion=true", "--set", "box_motion=true", "--set", "pedestrian_skip=true",
-               "--set", "neighbour_dropout=0.5", "--set", "hidden_size=32", "--set", "edge_dim=16",
-               "--set", "dropout=0.3", "--set", "weight_decay=0.001", "--set", "input_noise=0.1",
-               "--set", "node_dropout=0.2", "--set", "aux_weight=1.0", "--set", "observed_weight=2.0"]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # beside the script: its helpers
+from machine import cpu_model  # noqa: E402
+
+from stipgraph.graphmodel.recipes import RECIPES  # noqa: E402
+
+
+def recipe_options(model: str, family: str) -> list[str]:
+    """`--model M` and the settings of M's default recipe (`--recipe cv`) for a protocol family, spelled out as
+    command-line options, so each row of docs/results.md shows what it ran (the recipe would fill them anyway)."""
+    options = ["--model", model]
+    for name, setting in RECIPES["cv"][model][family].items():
+        text = str(setting).lower() if isinstance(setting, bool) else str(setting)
+        options += ["--epochs", text] if name == "epochs" else ["--set", f"{name}={text}"]
+    return options
+
+
+GRAPH_PAPER = recipe_options("graph", "paper")
 """The graph model under the paper protocol as chosen by CV: the two-state (switching) head trained branch by
 branch, ego-compensated and box motion, the pedestrian's own state beside the graph's, neighbourhood dropout,
-a smaller, more regularised network (docs/results.md has the study behind it)."""
-GRAPH_BENCHMARK = ["--model", "graph", "--epochs", "15", "--set", "ego_motion=true", "--set", "box_motion=true"]
+a smaller, more regularised network."""
+GRAPH_BENCHMARK = recipe_options("graph", "benchmark")
 """The graph model under the benchmark protocol as chosen by CV: the paper's network with box and ego motion."""
 PROTOCOLS = {
     "paper_h30": ["--protocol", "paper", "--horizon", "30"],
@@ -199,7 +210,7 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "```",
         "",
         f"for every row, with the OPTIONS of its last column. The cross-validations' own wall times sum to {seconds / 60:.0f} minutes on "
-        f"{_cpu_model()}, {_cores()} cores"
+        f"{cpu_model()}, {_cores()} cores"
         + (" (reduced test run)" if reduced else "") + ".",
         "",
         "The graph rows run the graph model with the settings of its default recipe (`--recipe cv`, "
@@ -218,16 +229,6 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
     if written:
         parts += ["## Figures", ""] + [f"![{name}](figures/{name})" for name in written] + [""]
     return "\n".join(parts)
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _cores() -> int:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 import warnings
@@ -27,6 +26,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from machine import cpu_model  # noqa: E402
+
 from stipgraph.graphmodel.models.config import ModelConfig, settable_fields  # noqa: E402
 from stipgraph.graphmodel.models.graph import GraphIntentModel  # noqa: E402
 from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
@@ -35,16 +36,6 @@ from stipgraph.graphmodel.recipes import recipe_settings  # noqa: E402
 DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
 """JAAD geometry mode's pedestrian, context and object feature widths."""
 VARIANTS = ("eager", "torchscript", "window")
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def build(args: argparse.Namespace) -> GraphIntentModel:

@@ -42,18 +42,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from machine import status_kb
+
 TARGET_TIME_RATIO = 100.0
 TARGET_MEMORY_RATIO = 1 / 20
-
-
-def _status_kb(field: str) -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
 
 
 class PeakRss:
@@ -69,8 +61,8 @@ class PeakRss:
             self.source = "VmHWM after clear_refs"
         except OSError:
             self.source = "ru_maxrss (includes the imports)"
-        self.baseline_mb = (_status_kb("VmRSS") or 0) / 1024
-        self.anon_baseline_mb = self.anon_peak_mb = (_status_kb("RssAnon") or 0) / 1024
+        self.baseline_mb = (status_kb("VmRSS") or 0) / 1024
+        self.anon_baseline_mb = self.anon_peak_mb = (status_kb("RssAnon") or 0) / 1024
         self._stop = threading.Event()
         self._sampler = threading.Thread(target=self._sample, daemon=True)
         self._sampler.start()
@@ -78,13 +70,13 @@ class PeakRss:
 
     def _sample(self) -> None:
         while not self._stop.wait(self.interval):
-            self.anon_peak_mb = max(self.anon_peak_mb, (_status_kb("RssAnon") or 0) / 1024)
+            self.anon_peak_mb = max(self.anon_peak_mb, (status_kb("RssAnon") or 0) / 1024)
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._sampler.join()
-        self.anon_peak_mb = max(self.anon_peak_mb, (_status_kb("RssAnon") or 0) / 1024)
-        peak_kb = _status_kb("VmHWM") if self.source.startswith("VmHWM") else None
+        self.anon_peak_mb = max(self.anon_peak_mb, (status_kb("RssAnon") or 0) / 1024)
+        peak_kb = status_kb("VmHWM") if self.source.startswith("VmHWM") else None
         self.peak_mb = (peak_kb or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024
 
 
