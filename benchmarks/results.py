@@ -28,6 +28,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # beside the script: its helpers
 from machine import cpu_model  # noqa: E402
 
+from stipgraph.graphmodel import compare  # noqa: E402
 from stipgraph.graphmodel.recipes import RECIPES  # noqa: E402
 
 
@@ -127,27 +128,78 @@ def best_model(results: dict[str, dict[str, Any]], protocol: str, key: str) -> s
     return max(scored, key=scored.get) if scored else None
 
 
-def headline(results: dict[str, dict[str, Any]]) -> str:
+def protocol_of(name: str) -> str:
+    """The headline protocol of a run name (`paper_h30_boosted_switching` -> `paper_h30`)."""
+    return next(protocol for protocol in HEADLINE if name.startswith(protocol + "_"))
+
+
+def paired_differences(results: dict[str, dict[str, Any]], folder: Path, draws: int) -> dict[str, dict[str, Any]]:
+    """`<protocol>_<model>` -> the paired comparison graph - model (`stipgraph compare`) of each protocol's
+    other models, on the same bootstrap draws of videos."""
+    found = {}
+    for protocol in HEADLINE:
+        if f"{protocol}_graph" not in results:
+            continue
+        graph = compare.load_pooled(folder / "cv" / f"{protocol}_graph.json")
+        for model in MODELS:
+            if model != "graph" and f"{protocol}_{model}" in results:
+                other = compare.load_pooled(folder / "cv" / f"{protocol}_{model}.json")
+                found[f"{protocol}_{model}"] = compare.paired(graph, other, draws=draws)
+    return found
+
+
+def difference_cell(comparison: dict[str, Any] | None, key: str) -> str:
+    """graph - model of `key`: the pooled difference and its paired interval, bold where the interval excludes 0."""
+    if comparison is None:
+        return "-"
+    band, point = compare.lookup(comparison["difference"], key), compare.lookup(comparison["value"], key)
+    if band is None or point is None:
+        return "-"
+    text = f"{point:+.3f} [{band['ci95'][0]:+.3f}, {band['ci95'][1]:+.3f}]"
+    return f"**{text}**" if compare.verdict(band) != "none" else text
+
+
+def headline(results: dict[str, dict[str, Any]], pairs: dict[str, dict[str, Any]]) -> str:
     """The README tables: per protocol family, each protocol and model with its headline figures and intervals;
-    the best model of each protocol by CV (on the middle figure, the AUC the issue's targets name) in bold."""
+    the best model of each protocol by CV (on the middle figure, the AUC the issue's targets name) in bold, and
+    the graph model's paired difference from each model on that figure."""
     lines: list[str] = []
     for family in ("paper", "benchmark"):
         protocols = [protocol for protocol in HEADLINE if protocol.startswith(family)]
         keys = HEADLINE[protocols[0]]
         names = [NAMES.get(key, key) for key in keys]
-        lines += ["", "| protocol | model | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(keys)]
+        lines += ["", "| protocol | model | " + " | ".join(names) + f" | graph - model, {NAMES.get(keys[1], keys[1])}"
+                  " (paired) |", "|---|---|" + "---|" * (len(keys) + 1)]
         for protocol in protocols:
             best = best_model(results, protocol, keys[1])
             for model in MODELS:
                 result = results.get(f"{protocol}_{model}")
                 if result is not None:
                     name = f"**{model}**" if model == best else model
-                    lines.append(f"| {TITLES[protocol]} | {name} | " + " | ".join(cell(result, key) for key in keys) + " |")
+                    paired_cell = "" if model == "graph" else difference_cell(pairs.get(f"{protocol}_{model}"), keys[1])
+                    lines.append(f"| {TITLES[protocol]} | {name} | " + " | ".join(cell(result, key) for key in keys)
+                                 + f" | {paired_cell} |")
     bests = [f"{TITLES[protocol]}: **{best_model(results, protocol, keys[1])}**" for protocol, keys in HEADLINE.items()
              if best_model(results, protocol, keys[1])]
     lines += ["", "Best by CV (the highest pooled out-of-fold AUC; under the benchmark protocol its AUC, the balanced "
-                  "accuracy): " + "; ".join(bests) + "."]
+                  "accuracy): " + "; ".join(bests) + ". The last column is the graph model minus that model on "
+                  "the same bootstrap draws of videos (`stipgraph compare`); bold where its 95% interval excludes "
+                  "zero, the only gaps this table shows."]
     return "\n".join(lines).strip()
+
+
+def paired_table(pairs: dict[str, dict[str, Any]]) -> str:
+    """docs/results.md: graph - model on every headline figure of its protocol, paired."""
+    lines = ["| protocol | graph minus | figure | difference [paired 95%] | ahead |", "|---|---|---|---|---|"]
+    for name, comparison in pairs.items():
+        protocol = protocol_of(name)
+        for key in HEADLINE[protocol]:
+            band = compare.lookup(comparison["difference"], key)
+            ahead = {"first": "graph", "second": comparison["second"].removeprefix(protocol + "_"),
+                     "none": "-"}[compare.verdict(band)]
+            lines.append(f"| {TITLES[protocol]} | {name.removeprefix(protocol + '_')} | {NAMES.get(key, key)} | "
+                         f"{difference_cell(comparison, key)} | {ahead} |")
+    return "\n".join(lines)
 
 
 def protocol_table(results: dict[str, dict[str, Any]], protocol: str, commands: dict[str, str]) -> str:
@@ -187,7 +239,7 @@ def figures(results: dict[str, dict[str, Any]], out: Path, folder: Path) -> list
 
 
 def document(results: dict[str, dict[str, Any]], commands: dict[str, str], written: list[str], seconds: float,
-             reduced: bool) -> str:
+             reduced: bool, pairs: dict[str, dict[str, Any]]) -> str:
     """docs/results.md."""
     parts = [
         "# Results on JAAD, geometry mode, by cross-validation",
@@ -226,6 +278,12 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
     for protocol in (*PROTOCOLS, "paper_h60"):
         if any(name.startswith(protocol + "_") for name in results):
             parts += [f"## {TITLES[protocol]}", "", protocol_table(results, protocol, commands), ""]
+    if pairs:
+        parts += ["## Paired differences: the graph model minus each model", "",
+                  "Both models' out-of-fold predictions of the same windows scored on the same bootstrap draws of "
+                  "videos (`stipgraph compare GRAPH.json MODEL.json`): an interval that excludes zero (bold) "
+                  "shows a model ahead; one that holds zero shows neither, however the two rows above differ.",
+                  "", paired_table(pairs), ""]
     if written:
         parts += ["## Figures", ""] + [f"![{name}](figures/{name})" for name in written] + [""]
     return "\n".join(parts)
@@ -290,12 +348,16 @@ def main(argv: list[str] | None = None) -> None:
         return
     total = sum(result.get("seconds", 0.0) for result in results.values())
     written = figures(results, args.docs / "figures", args.out)
-    (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced))
-    table = headline(results)
+    pairs = paired_differences(results, args.out, args.bootstrap)
+    (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced, pairs))
+    table = headline(results, pairs)
     if str(args.readme) != "none":
         update_readme(args.readme, table)
     summary = {"seconds": seconds, "total_seconds": round(total, 1), "figures": written,
-               "best": {protocol: best_model(results, protocol, keys[1]) for protocol, keys in HEADLINE.items()}}
+               "best": {protocol: best_model(results, protocol, keys[1]) for protocol, keys in HEADLINE.items()},
+               "graph_minus": {name: {key: {"value": compare.lookup(pair["value"], key),
+                                            **(compare.lookup(pair["difference"], key) or {})}
+                                      for key in HEADLINE[protocol_of(name)]} for name, pair in pairs.items()}}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
 

@@ -5,6 +5,8 @@ Milliseconds per frame, p50 and p99 of wall clock and CPU time, for 1, 10 and 30
 Variants, measured interleaved in rounds so that the machine's load falls on all alike:
 - `eager`: `OnlineGraphStep` (staggered chains, the exact equivalent of eval's windows) in PyTorch;
 - `torchscript`: the same step traced and frozen (`torch.jit.optimize_for_inference`);
+- `onnxruntime`: the same step exported to ONNX (`stipgraph export --format onnx`'s graph) in an
+  onnxruntime session of one thread (`OnlinePredictor(..., onnxruntime=True)`);
 - `window`: the naive exact alternative, `GraphIntentModel.forward` on each pedestrian's last T frames
   every frame (what an online user without recurrent state would run).
 `latency_ms` is the `--report` variant. The network has random weights (latency does not depend on
@@ -14,6 +16,7 @@ them) unless `--checkpoint RUN` names a trained run; its dims are JAAD geometry 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
 import sys
@@ -32,10 +35,11 @@ from stipgraph.graphmodel.models.config import ModelConfig, settable_fields  # n
 from stipgraph.graphmodel.models.graph import GraphIntentModel  # noqa: E402
 from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
 from stipgraph.graphmodel.recipes import recipe_settings  # noqa: E402
+from stipgraph.online.runtime import OnnxRuntimeStep  # noqa: E402
 
 DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
 """JAAD geometry mode's pedestrian, context and object feature widths."""
-VARIANTS = ("eager", "torchscript", "window")
+VARIANTS = ("eager", "torchscript", "onnxruntime", "window")
 
 
 def build(args: argparse.Namespace) -> GraphIntentModel:
@@ -87,6 +91,8 @@ class Runner:
         self.history = self.online.initial_box_history(count)
         self.rows = torch.arange(count) * 7 + 3 * args.obs  # staggered tracks, all past T rows
         self.function = self.online
+        if variant == "onnxruntime":
+            self.function = OnnxRuntimeStep(self.online, threads=args.threads, objects=args.objects)
         if variant == "torchscript":
             with warnings.catch_warnings(), torch.inference_mode():
                 warnings.simplefilter("ignore")
@@ -112,6 +118,13 @@ class Runner:
                     self.history = out[3]
                 self.rows = self.rows + 1
         self.tick += 1
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
 
 
 def summarise(wall: list[float], cpu: list[float]) -> dict[str, float]:
@@ -140,7 +153,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all variants")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
-    parser.add_argument("--report", default="torchscript", choices=VARIANTS, help="the variant `latency_ms` shows")
+    parser.add_argument("--report", default="onnxruntime", choices=VARIANTS,
+                        help="the variant `latency_ms` shows (default: the exported step in onnxruntime, the deployment "
+                             "format)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -178,6 +193,7 @@ def main() -> None:
                      "recipe": None if args.checkpoint else args.recipe, "model": config.model, "threads": torch.get_num_threads(),
                      "checkpoint": args.checkpoint, "steps_per_point": args.steps * args.rounds},
         "machine": {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "torch": torch.__version__,
+                    "onnxruntime": _version("onnxruntime"),
                     "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                     "loadavg_before": [round(v, 2) for v in load_before],
                     "loadavg_after": [round(v, 2) for v in os.getloadavg()],

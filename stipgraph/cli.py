@@ -24,7 +24,7 @@ def main(debug: bool) -> None:
 
 for command in (stage_one.features, stage_two.train, stage_two.evaluate, stage_two.ensemble, stage_one.pretrain,
                 stage_one.check_cache_command, stage_one.merge_cache_command, stage_one.synth, stage_two.demo,
-                stage_two.cv, app.predict, app.export_command):
+                stage_two.cv, stage_two.compare, app.predict, app.export_command):
     main.add_command(command)
 
 

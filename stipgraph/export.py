@@ -8,7 +8,7 @@ reads (pedestrian (P, Dp), context (P, Dc), objects (P, N, Do), spatial (P, N, 8
 (P, N) bool, context_spatial (P, 8), object_class (P, N) int64, as the model uses them), `row` (P,)
 int64 (the pedestrian's row: 0 at its first frame), `state` (P, C, G, H) float32 and, with box
 motion, `box_history` (P, L, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
-`next_state` (and `next_box_history`). P may be any number; N is the run's object slots.
+`next_state` (and `next_box_history`). The number of pedestrians P and of object slots N may be any.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ from stipgraph.io import atomic_path, write_atomic
 FORMATS = ("torchscript", "onnx")
 EXAMPLE_PEDESTRIANS = 3
 ONNX_OPSET = 18
+OBJECT_INPUTS = ("objects", "spatial", "object_mask", "object_class")
+"""Inputs whose second axis is the object slots, dynamic in the ONNX graph like the pedestrians."""
 
 
 def example_path(out: Path) -> Path:
@@ -65,13 +67,16 @@ def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: P
         traced.save(str(temporary))
 
 
-def _onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
+def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
+    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number of pedestrians;
+    an InputError names the missing package when onnx or onnxscript is not installed."""
     missing = [name for name in ("onnx", "onnxscript") if importlib.util.find_spec(name) is None]
     if missing:
         raise InputError(f"export --format onnx needs the {' and '.join(missing)} package"
                          f"{'s' if len(missing) > 1 else ''} (pip install onnx onnxscript, or the dev extras)")
-    pedestrians = torch.export.Dim("pedestrians", min=1)
-    dynamic = tuple({0: pedestrians} for _ in inputs)
+    pedestrians, slots = torch.export.Dim("pedestrians", min=1), torch.export.Dim("object_slots", min=1)
+    dynamic = tuple({0: pedestrians, 1: slots} if name in OBJECT_INPUTS else {0: pedestrians}
+                    for name in step.input_names)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(step, inputs, dynamo=True, input_names=list(step.input_names),
@@ -92,7 +97,7 @@ def export(checkpoint: Path, format: str, out: Path, stride: int = 1) -> dict[st
         outputs = step(*inputs)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    (_torchscript if format == "torchscript" else _onnx)(step, inputs, out)
+    (_torchscript if format == "torchscript" else write_onnx)(step, inputs, out)
     arrays = {name: value.numpy() for name, value in named.items()}
     arrays.update({name: value.numpy() for name, value in zip(step.output_names, outputs)})
     example = example_path(out)

@@ -16,6 +16,8 @@ os.environ["STIPGRAPH_OFFLINE"] = "1"  # tests never reach the network: weights 
 
 SMALL_TRAIN = ("video_0012", "video_0157", "video_0198", "video_0325", "video_0335", "video_0342")
 SMALL_VAL = ("video_0073", "video_0181", "video_0263")
+TEST_VIDEO = SMALL_VAL[2]
+"""The test-split video of `split_cache`."""
 """Short videos, each with a behaviour track long enough for a 30+30 window and for the
 benchmark (cut length >= 76); together they hold crossing, non-crossing and irrelevant
 tracks, bystanders, group boxes and occlusion."""
@@ -84,3 +86,15 @@ def tiny_cache(small_jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) 
 
     out = tmp_path_factory.mktemp("tiny_cache") / "jaad.h5"
     return run_features(FeaturesConfig(dataset="jaad", root=small_jaad_root, out=out, progress=False))
+
+
+@pytest.fixture(scope="session")
+def split_cache(make_jaad_root: Callable[..., Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A geometry cache whose index has train, val and test (`TEST_VIDEO`) videos; treat as read-only."""
+    from stipgraph.extract.config import FeaturesConfig
+    from stipgraph.extract.run import run_features
+
+    root = make_jaad_root(train=SMALL_TRAIN, val=SMALL_VAL[:2], unsplit=[TEST_VIDEO])
+    (root / "split_ids" / "default" / "test.txt").write_text(f"{TEST_VIDEO}\n")
+    return run_features(FeaturesConfig(dataset="jaad", root=root, out=tmp_path_factory.mktemp("cv") / "c.h5",
+                                       progress=False))

@@ -34,6 +34,7 @@ def test_reduced_results_write_the_docs_the_figures_and_the_readme_table(results
     assert all((tmp_path / "docs" / "figures" / name).read_bytes().startswith(b"\x89PNG") for name in figures)
     table = readme.read_text()
     assert "\nold\n" not in table and "rest" in table and "accuracy (mean over future frames)" in table and "Best by CV" in table
+    assert "graph - model, AUC (paired)" in table and "Paired differences" in text and "| boosted | AUC |" in text
     ran = []
     monkeypatch.setattr(results_script, "stipgraph", lambda *a: ran.append(a))
     results_script.main(args)  # resumed: every cross-validation is there already

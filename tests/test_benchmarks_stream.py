@@ -20,6 +20,7 @@ def test_stream_benchmark_prints_latencies_and_settings():
     result = json.loads(done.stdout)
     assert set(result["latency_ms"]) == {"1", "3"}
     assert all(set(value) == {"p50", "p99"} and value["p50"] > 0 for value in result["latency_ms"].values())
-    assert set(result["variants"]) == {"eager", "torchscript", "window"}
+    assert set(result["variants"]) == {"eager", "torchscript", "onnxruntime", "window"}
+    assert result["reported_variant"] == "onnxruntime" and result["machine"]["onnxruntime"]
     assert result["settings"]["hidden_size"] == 16 and result["settings"]["chains_per_pedestrian"] == 3
     assert result["settings"]["threads"] == 1 and len(result["machine"]["loadavg_before"]) == 3

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import SMALL_TRAIN, SMALL_VAL
+from conftest import TEST_VIDEO
 
 from stipgraph.cache.reader import FeatureCache, open_cache
 from stipgraph.cli import main
@@ -24,21 +24,8 @@ from stipgraph.graphmodel.config import EvalConfig
 from stipgraph.graphmodel.cv import CVConfig, assign_folds, run_cv
 from stipgraph.graphmodel.options import train_config
 
-TEST_VIDEO = SMALL_VAL[2]
 SETTINGS = dict(obs_frames=10, horizon_frames=6, stride_frames=10, epochs=2, batch_size=32, hidden_size=16,
                 edge_dim=8, num_threads=1, progress=False)
-
-
-@pytest.fixture(scope="module")
-def split_cache(make_jaad_root, tmp_path_factory) -> Path:
-    """A geometry cache whose index has train, val and test videos."""
-    from stipgraph.extract.config import FeaturesConfig
-    from stipgraph.extract.run import run_features
-
-    root = make_jaad_root(train=SMALL_TRAIN, val=SMALL_VAL[:2], unsplit=[TEST_VIDEO])
-    (root / "split_ids" / "default" / "test.txt").write_text(f"{TEST_VIDEO}\n")
-    return run_features(FeaturesConfig(dataset="jaad", root=root, out=tmp_path_factory.mktemp("cv") / "c.h5",
-                                       progress=False))
 
 
 def cv_config(cache: Path, folder: Path, folds: int = 3, **settings) -> CVConfig:
@@ -50,7 +37,8 @@ def cv_config(cache: Path, folder: Path, folds: int = 3, **settings) -> CVConfig
 
 
 def without_seconds(result: dict) -> dict:
-    return {key: value for key, value in result.items() if key != "seconds"}
+    """A cv's results without its timing and the path of its pooled file."""
+    return {key: value for key, value in result.items() if key not in ("seconds", "pooled_file")}
 
 
 def test_folds_are_disjoint_by_video_and_hold_both_classes():
@@ -149,6 +137,9 @@ def test_a_killed_cv_resumes_to_the_uninterrupted_result(split_cache, cross_vali
     assert (tmp_path / "folds" / "r0_f0" / "oof.npz").exists() and not (tmp_path / "folds" / "r0_f1" / "oof.npz").exists()
     resumed = run_cv(cv_config(split_cache, tmp_path))
     assert without_seconds(resumed) == without_seconds(reference)
+    with np.load(resumed["pooled_file"]) as again, np.load(reference["pooled_file"]) as first:
+        assert sorted(again.files) == sorted(first.files)
+        assert all(np.array_equal(again[name], first[name]) for name in first.files)
 
 
 def test_final_run_on_train_and_val_takes_the_cv_settings_and_temperature(cross_validated, split_cache, tmp_path):

@@ -54,12 +54,17 @@ def val_videos(root):
     return sorted(video for video, split in jaad.read_splits(root).items() if split == "val")
 
 
-@pytest.mark.parametrize("torchscript", [False, True], ids=["eager", "torchscript"])
-def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root, torchscript):
+@pytest.mark.parametrize("runtime", ["eager", "torchscript", "onnxruntime"])
+def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root, runtime):
     worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, val_videos(small_jaad_root),
-                                         torchscript=torchscript)
+                                         torchscript=runtime == "torchscript", onnxruntime=runtime == "onnxruntime")
     assert predictor.recurrent
     assert worst < 1e-5, worst
+
+
+def test_one_runtime_at_a_time(graph_run):
+    with pytest.raises(InputError, match="one of torchscript and onnxruntime"):
+        OnlinePredictor.load(graph_run, 1920, 1080, torchscript=True, onnxruntime=True)
 
 
 def test_window_buffer_model_online_equals_eval(tiny_cache, small_jaad_root, tmp_path):

@@ -1,4 +1,4 @@
-"""Stage-two commands: train, eval, ensemble and the demo (parse -> config -> run -> print)."""
+"""Stage-two commands: train, cv, compare, eval, ensemble and the demo (parse -> config -> run -> print)."""
 
 from __future__ import annotations
 
@@ -156,6 +156,31 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
                "temperature": result["calibration"]["temperature"], "fitted_on": "cv"}
     click.echo(format_metrics(summary))
     click.echo(f"cross-validation written to {json_out}")
+
+
+@click.command()
+@click.argument("first", type=click.Path(path_type=Path))
+@click.argument("second", type=click.Path(path_type=Path))
+@click.option("--bootstrap", type=click.IntRange(1), default=1000, show_default=True,
+              help="Draws of the paired video bootstrap.")
+@click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the comparison here.")
+@guarded
+def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) -> None:
+    """Paired difference FIRST - SECOND of two cross-validations (`stipgraph cv` JSONs) of the same windows.
+
+    Both are scored on the same bootstrap draws of videos, so each difference gets an interval of
+    its own, narrower than the two models' intervals side by side; where it holds zero, neither
+    model is shown ahead.
+    """
+    from stipgraph.graphmodel import compare as comparison
+    from stipgraph.io import write_json_atomic
+
+    one, two = comparison.load_pooled(first), comparison.load_pooled(second)
+    result = comparison.paired(one, two, draws=bootstrap)
+    click.echo(comparison.table(result, one.value, two.value))
+    if json_out:
+        write_json_atomic(json_out, result)
+        click.echo(f"comparison written to {json_out}")
 
 
 @click.command("eval")

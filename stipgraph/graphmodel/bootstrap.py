@@ -155,6 +155,24 @@ def combine(replicates: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def differences(first: dict[str, Any], second: dict[str, Any]) -> dict[str, Any]:
+    """Draw by draw `first` - `second` of two replicate sets made with the same draws (the same windows,
+    videos and seed): a paired bootstrap, whose interval is far narrower than either set's when the two
+    models err on the same videos. Draws where either metric is undefined are left out."""
+    out: dict[str, Any] = {}
+    for key, values in first.items():
+        if key not in second:
+            continue
+        other = second[key]
+        if isinstance(values, dict):
+            out[key] = differences(values, other)
+        elif values and isinstance(values[0], list):
+            continue  # per-frame lists hold only the defined draws, no longer aligned
+        else:
+            out[key] = [a - b if a is not None and b is not None else None for a, b in zip(values, other)]
+    return out
+
+
 def summarise(replicates: dict[str, Any]) -> dict[str, Any]:
     """Replicates -> intervals: every metric {"mean", "ci95", "draws"}, per-frame ones as lists of them."""
     out: dict[str, Any] = {}

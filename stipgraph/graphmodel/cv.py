@@ -7,7 +7,8 @@ by the fold seed; every fold must hold both classes). A fold's model trains on t
 with nothing selected on the held-out fold: a fixed number of epochs, the last kept (`train_splits`
 train and val, no early stopping, no val calibration). Repeats reshuffle the folds with other seeds. A
 finished fold leaves its predictions in `<out>/r<repeat>_f<fold>/oof.npz`; a killed cv, run again with the
-same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next.
+same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next. The
+pooled scored arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.compare`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ from stipgraph.io import canonical_json, write_atomic, write_json_atomic
 
 CV_CONFIG_FILE = "cv_config.json"
 OOF_FILE = "oof.npz"
+POOLED_FILE = "pooled.npz"
+"""In the fold folder, what every window was scored on: its key, labels, each repeat's probabilities,
+video and onset flag (what `stipgraph compare` pairs two cross-validations on)."""
 FORMAT = 1
 
 
@@ -179,22 +183,35 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
     bar.close()
     if any(np.isnan(values).any() for outputs in pooled for values in outputs.values()):
         raise InputError("the folds did not predict every window", folder)
-    result = _summarise(cfg, spec, train_cfg, task, everything, pooled, fold_results)
+    scored = [task.interval_arrays(train_cfg, everything, outputs) for outputs in pooled]
+    _save_pooled(folder / POOLED_FILE, [w.key for w in everything.windows], scored)
+    result = _summarise(cfg, spec, train_cfg, task, everything, pooled, scored, fold_results)
     result["cache"] = identity_of_cache
+    result["pooled_file"] = str(folder / POOLED_FILE)
     result["seconds"] = round(time.perf_counter() - started, 1)
     write_json_atomic(cfg.json_out, result)
     return result
 
 
+def _save_pooled(path: Path, keys: list[tuple[str, str, int]],
+                 scored: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> None:
+    labels, _, videos, onset = scored[0]
+    arrays = {"window_video": np.array([k[0] for k in keys]), "window_track": np.array([k[1] for k in keys]),
+              "window_start": np.array([k[2] for k in keys], dtype=np.int64), "labels": labels,
+              "prob": np.stack([prob for _, prob, _, _ in scored]), "videos": videos, "onset": onset}
+    write_atomic(path, lambda handle: np.savez(handle, **arrays))
+
+
 def _summarise(cfg: CVConfig, spec: Any, train_cfg: TrainConfig, task: Any, everything: Any,
-               pooled: list[dict[str, np.ndarray]], fold_results: list[dict[str, Any]]) -> dict[str, Any]:
+               pooled: list[dict[str, np.ndarray]], scored: list[tuple[np.ndarray, ...]],
+               fold_results: list[dict[str, Any]]) -> dict[str, Any]:
     """The JSON of a cv: `value`, the metrics of the pooled out-of-fold predictions (the mean over
     repeats); `metrics`, each with the mean and 95% interval of a video bootstrap (the repeats'
     draws together); a temperature fitted on the out-of-fold logits; and each fold's own metrics."""
     metrics, replicates, logits_all, labels_all = [], [], [], []
     for repeat, outputs in enumerate(pooled):
         metrics.append(task.metrics(train_cfg, everything, outputs))
-        labels, prob, videos, onset = task.interval_arrays(train_cfg, everything, outputs)
+        labels, prob, videos, onset = scored[repeat]
         replicates.append(metric_replicates(labels, prob, videos, onset, draws=cfg.bootstrap, seed=repeat))
         logits, calibration_labels, _ = task.calibration_data(train_cfg, everything, outputs)
         logits_all.append(np.asarray(logits).reshape(-1))

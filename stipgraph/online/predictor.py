@@ -28,6 +28,7 @@ from stipgraph.graphmodel.evaluate import current_calibration
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
 from stipgraph.online.geometry import GeometryFeatures
 from stipgraph.online.inputs import FrameFeatures, FrameObject, Pedestrian, Prediction, check_pedestrians
+from stipgraph.online.runtime import OnnxRuntimeStep
 from stipgraph.online.window import WindowBuffer
 
 DEFAULT_PATIENCE = 30
@@ -53,12 +54,15 @@ class OnlinePredictor:
     carries ceil(T / s) chains instead of T, less work per frame, and the forecast between two
     complete windows reads the last T - s + 1 to T rows. `calibrated` applies the run's
     temperature (its calibration.json, fitted on val for the weights the run holds); `torchscript`
-    runs the recurrent step traced and frozen (less Python per frame, the same numbers).
+    runs the recurrent step traced and frozen (less Python per frame, the same numbers), `onnxruntime`
+    exported to ONNX in an onnxruntime session of one thread (the fastest per frame at these sizes;
+    the same numbers to float rounding).
     """
 
     def __init__(self, run: rundir.LoadedRun, features: Any, width: int, height: int, *,
                  patience: int = DEFAULT_PATIENCE, stride: int = 1, calibrated: bool = False,
-                 horizon: int | None = None, device: str = "cpu", torchscript: bool = False):
+                 horizon: int | None = None, device: str = "cpu", torchscript: bool = False,
+                 onnxruntime: bool = False):
         if run.spec.task_name != "crossing":
             raise InputError(f"the online predictor runs crossing models; {run.spec.name} is of the "
                              f"{run.spec.task_name} task", path=run.run_dir)
@@ -88,7 +92,15 @@ class OnlinePredictor:
         network = run.network
         self.step = OnlineGraphStep(network, self.obs_frames, stride).to(self.device) \
             if network is not None and supports_online_step(network) else None
-        self._run_step = self.step.traced() if self.step is not None and torchscript else self.step
+        if torchscript and onnxruntime:
+            raise InputError("choose one of torchscript and onnxruntime for the online step")
+        self._run_step = self.step
+        if self.step is not None and torchscript:
+            self._run_step = self.step.traced()
+        elif self.step is not None and onnxruntime:
+            if self.device.type != "cpu":
+                raise InputError(f"the onnxruntime step runs on the CPU, not {self.device}")
+            self._run_step = OnnxRuntimeStep(self.step, objects=self.max_objects)
         self.buffer = None if self.step is not None else WindowBuffer(run, self.obs_frames, self.max_objects,
                                                                        width, height)
         self.tracks: dict[str, TrackState] = {}
@@ -102,7 +114,7 @@ class OnlinePredictor:
              scene: Mapping[str, Any] | None = None, patience: int = DEFAULT_PATIENCE, stride: int = 1,
              calibrated: bool = False, horizon: int | None = None, cache: str | Path | None = None,
              encoder: str | Path | None = None, weights: str | Path | None = None,
-             device: str = "cpu", torchscript: bool = False) -> OnlinePredictor:
+             device: str = "cpu", torchscript: bool = False, onnxruntime: bool = False) -> OnlinePredictor:
         """A predictor for a run folder (or a file in it), on `width` x `height` images at `fps` (default: the
         training cache's rate). Geometry mode needs nothing else. Visual mode rebuilds the run's two
         encoders from the identities its cache records (`random` seeds and ImageNet weights from
@@ -118,7 +130,8 @@ class OnlinePredictor:
         else:
             features = _visual_features(run, cache, encoder, weights, width, height, fps, max_objects, device)
         predictor = cls(run, features, width, height, patience=patience, stride=stride, calibrated=calibrated,
-                        horizon=horizon, device=device, torchscript=torchscript)
+                        horizon=horizon, device=device, torchscript=torchscript,
+                        onnxruntime=onnxruntime)
         predictor.reset(scene)
         return predictor
 

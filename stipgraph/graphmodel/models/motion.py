@@ -74,13 +74,18 @@ def ego_lateral(now: Terms, then: Terms) -> torch.Tensor:
     return (now[0] - then[0] - drift) / now[1]
 
 
-def _ego_columns(speeds: list[torch.Tensor], toward: torch.Tensor, summed: torch.Tensor,
+def _ego_columns(speeds: torch.Tensor, toward: torch.Tensor, summed: torch.Tensor,
                  summed_size: torch.Tensor) -> torch.Tensor:
-    columns = []
-    for speed in speeds:
-        columns += [speed, toward * speed, speed.abs()]
-    columns += [summed, toward * summed, summed_size]
-    return torch.asinh(torch.stack(columns, dim=-1))
+    """speeds (..., lags), the rest (...) -> asinh of [speed, toward * speed, |speed|] per lag, then the sums."""
+    toward = toward.unsqueeze(-1)
+    per_lag = torch.stack([speeds, toward * speeds, speeds.abs()], dim=-1).flatten(-2)  # (..., 3 * lags), lag-major
+    sums = torch.stack([summed, toward.squeeze(-1) * summed, summed_size], dim=-1)
+    return torch.asinh(torch.cat([per_lag, sums], dim=-1))
+
+
+def _per_second(lags: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """(lags,) factors turning a change over each lag into one per second."""
+    return torch.tensor([BOX_MOTION_FPS / lag for lag in lags], dtype=like.dtype, device=like.device)
 
 
 def ego_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = EGO_MOTION_LAGS) -> torch.Tensor:
@@ -95,7 +100,8 @@ def ego_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = EGO_MOTION
     """
     terms = ego_terms(context_spatial)
     toward = -torch.sign(terms[3])
-    speeds = [ego_lateral(terms, tuple(_lagged(t, lag) for t in terms)) * (BOX_MOTION_FPS / lag) for lag in lags]
+    speeds = torch.stack([ego_lateral(terms, tuple(_lagged(t, lag) for t in terms)) for lag in lags], dim=-1)
+    speeds = speeds * _per_second(lags, speeds)
     steps = ego_lateral(terms, tuple(_lagged(t, 1) for t in terms))
     return _ego_columns(speeds, toward, steps.cumsum(1), steps.abs().cumsum(1))
 
@@ -103,22 +109,31 @@ def ego_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = EGO_MOTION
 def chain_motion(rows: torch.Tensor, first: torch.Tensor, box: bool, ego: bool) -> torch.Tensor:
     """The motion inputs at the last of `rows` (P, L + 1, 8) for chains whose windows start at row `first`
     (P, C) of them -> (P, C, box and/or ego columns): `box_motion` and `ego_motion` of each chain's window
-    at its last frame, reading only the rows each lag needs (no window is rebuilt)."""
+    at its last frame, reading only the rows each lag needs (no window is rebuilt), all lags in one gather."""
     current = rows.shape[1] - 1
+    batch, chains = first.shape
     columns = []
+
+    def lagged_rows(values: torch.Tensor, lags: tuple[int, ...]) -> torch.Tensor:
+        """values (P, L + 1, D) at each chain's row `lag` before the last, or its first row -> (P, C, lags, D)."""
+        earlier = torch.maximum(first.unsqueeze(-1), current - torch.tensor(lags, device=first.device))  # (P, C, lags)
+        offsets = torch.arange(batch, device=first.device).view(-1, 1, 1) * values.shape[1]  # rows of the flat table
+        found = values.reshape(-1, values.shape[-1]).index_select(0, (earlier + offsets).flatten())
+        return found.view(batch, chains, len(lags), values.shape[-1])
+
     if box:
         static, tracked = box_terms(rows)  # (P, L + 1, 4) each
-        columns.append(static[:, -1:].expand(-1, first.shape[1], -1))
-        for lag in BOX_MOTION_LAGS:
-            earlier = first.clamp(min=current - lag).unsqueeze(-1).expand(-1, -1, tracked.shape[-1])  # (P, C, 4)
-            columns.append((tracked[:, -1:] - tracked.gather(1, earlier)) * (BOX_MOTION_FPS / lag))
+        columns.append(static[:, -1:].expand(-1, chains, -1))
+        change = tracked[:, -1:].unsqueeze(1) - lagged_rows(tracked, BOX_MOTION_LAGS)  # (P, C, lags, 4)
+        columns.append((change * _per_second(BOX_MOTION_LAGS, change).view(-1, 1)).flatten(-2))
     if ego:
-        terms = ego_terms(rows)  # (P, L + 1) each
-        now = tuple(t[:, -1:] for t in terms)  # (P, 1): broadcast over the chains
-        speeds = [ego_lateral(now, tuple(t.gather(1, first.clamp(min=current - lag)) for t in terms))
-                  * (BOX_MOTION_FPS / lag) for lag in EGO_MOTION_LAGS]
-        steps = F.pad(ego_lateral(tuple(t[:, 1:] for t in terms), tuple(t[:, :-1] for t in terms)), (1, 0))
-        summed, summed_size = steps.cumsum(1), steps.abs().cumsum(1)  # (P, L + 1): a chain's sums are differences
-        columns.append(_ego_columns(speeds, -torch.sign(now[3]), summed[:, -1:] - summed.gather(1, first),
-                                    summed_size[:, -1:] - summed_size.gather(1, first)))
+        terms = torch.stack(ego_terms(rows), dim=-1)  # (P, L + 1, 4)
+        now = tuple(terms[:, -1:, None, index] for index in range(4))  # (P, 1, 1) each: broadcast
+        then = lagged_rows(terms, EGO_MOTION_LAGS).unbind(-1)  # (P, C, lags) each
+        speeds = ego_lateral(now, then)
+        speeds = speeds * _per_second(EGO_MOTION_LAGS, speeds)
+        steps = F.pad(ego_lateral(tuple(terms[:, 1:].unbind(-1)), tuple(terms[:, :-1].unbind(-1))), (1, 0))
+        sums = torch.stack([steps.cumsum(1), steps.abs().cumsum(1)], dim=-1)  # (P, L + 1, 2): a chain's are differences
+        sums = sums[:, -1:] - sums.gather(1, first.unsqueeze(-1).expand(-1, -1, 2))  # (P, C, 2)
+        columns.append(_ego_columns(speeds, -torch.sign(now[3].squeeze(-1)), sums[..., 0], sums[..., 1]))
     return torch.cat(columns, dim=-1)

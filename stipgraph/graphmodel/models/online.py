@@ -31,7 +31,6 @@ from torch.nn import functional as F
 
 from stipgraph.graphmodel.models.graph import GraphIntentModel
 from stipgraph.graphmodel.models.layers import (
-    build_adjacency,
     build_full_adjacency,
     masked_pool,
     normalise_adjacency,
@@ -55,9 +54,27 @@ def _gru_cell(gru: nn.GRU, input_gates: torch.Tensor, hidden: torch.Tensor) -> t
     against `hidden` (..., H): PyTorch's GRU equations, r and z gates first, then n."""
     hidden_gates = F.linear(hidden, gru.weight_hh_l0, gru.bias_hh_l0)  # (..., 3H)
     size = hidden.shape[-1]
-    reset_update = hidden_gates[..., : 2 * size].add_(input_gates[..., : 2 * size]).sigmoid_()  # in place: r, z
+    reset_update = torch.sigmoid(hidden_gates[..., : 2 * size] + input_gates[..., : 2 * size])  # r, z
     new = torch.addcmul(input_gates[..., 2 * size :], reset_update[..., :size], hidden_gates[..., 2 * size :]).tanh_()
-    return torch.lerp(new, hidden, reset_update[..., size:])  # (1 - z) n + z h
+    return torch.addcmul(new, reset_update[..., size:], hidden - new)  # (1 - z) n + z h
+
+
+def _unroll(gru: nn.GRU, start: torch.Tensor, steps: int) -> torch.Tensor:
+    """`gru` run `steps` steps from hidden state `start` (P, H) with `start` as every step's input, as the
+    model's prediction GRU runs -> (P, K, H). The constant input's gates are computed once, and each step
+    is five small kernels where `nn.GRU` spends about twice as long per step at these sizes."""
+    size = start.shape[-1]
+    input_gates = _input_gates(gru, start)  # (P, 3H), the same every step
+    reset_update_input, new_input = input_gates[:, : 2 * size], input_gates[:, 2 * size :]
+    weight, bias = gru.weight_hh_l0.t(), gru.bias_hh_l0
+    hidden, outputs = start, []
+    for _ in range(steps):
+        hidden_gates = torch.addmm(bias, hidden, weight)  # (P, 3H)
+        reset_update = torch.sigmoid(reset_update_input + hidden_gates[:, : 2 * size])
+        new = torch.addcmul(new_input, reset_update[:, :size], hidden_gates[:, 2 * size :]).tanh_()
+        hidden = torch.addcmul(new, reset_update[:, size:], hidden - new)
+        outputs.append(hidden)
+    return torch.stack(outputs, dim=1)
 
 
 def _input_gates(gru: nn.GRU, values: torch.Tensor) -> torch.Tensor:
@@ -84,36 +101,65 @@ def _mix(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor) -> 
     return mixed.squeeze(3) + _object_terms(adjacency[..., count:], objects)
 
 
-def _layer(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor, weight: torch.Tensor, star: bool,
+def _layer(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor, weight: torch.Tensor,
            rows_only: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """One graph layer A X W: adjacency (P, C, M, M), rows (P, C, R, H) (pedestrian, context), objects
-    (P, 1 or C, N, H) -> the next rows and objects (None with `rows_only`, the last layer).
+    """One fully connected graph layer A X W: adjacency (P, C, M, M), rows (P, C, R, H) (pedestrian, context),
+    objects (P, 1 or C, N, H) -> the next rows and objects (None with `rows_only`, the last layer).
 
     Where objects are still shared by every chain, W is applied first (one product per object
     rather than per chain); otherwise, as the model does, after mixing, and with `rows_only` only
-    to the rows read out. In the star graph (`star`) an object row mixes only the pedestrian and
-    itself, so its zero entries are skipped.
+    to the rows read out.
     """
     count = rows.shape[2]
-    wanted = count if rows_only else adjacency.shape[2]
     if objects.shape[1] == 1 and not rows_only:
         rows, objects = rows @ weight, objects @ weight
-        mixed_rows = _mix(adjacency[:, :, :count], rows, objects)
-        pedestrian, mixed = rows[:, :, :1], None
+        return _mix(adjacency[:, :, :count], rows, objects), _mix(adjacency[:, :, count:], rows, objects)
+    mixed = _mix(adjacency[:, :, :count] if rows_only else adjacency, rows, objects)
+    if rows_only:
+        return mixed @ weight, None
+    return mixed[:, :, :count] @ weight, mixed[:, :, count:] @ weight
+
+
+def _star_layers(rows: torch.Tensor, objects: torch.Tensor, context_weight: torch.Tensor,
+                 object_weights: torch.Tensor, mask: torch.Tensor, weights: list[torch.Tensor], norm: str,
+                 keep_objects: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The star graph's layers A X W in closed form, no (M, M) adjacency built: rows (P, C, 2, H) (pedestrian,
+    context), objects (P, 1, N, H) shared by every chain, edge weights to the context node (P, C) and to the
+    objects (P, C, N) (zero for padding), mask (P, 1, N) float -> the last layer's rows (P, C, 2, H) and, with
+    `keep_objects`, its object rows (P, C, N, H).
+
+    In `build_adjacency`'s star the pedestrian row is [1, w_c, w_j], the context row [w_c, 1], a real
+    object's row [w_j, its own 1]; row normalisation divides each by its sum. Object rows are held as
+    scale * raw with a per-object scale >= 0 (ReLU commutes with it), so the pedestrian's weighted sum
+    over objects is one batched product and no per-chain object tensor is scaled.
+    """
+    pedestrian, context = rows[:, :, 0], rows[:, :, 1]  # (P, C, H) each
+    context_w, object_w = context_weight.unsqueeze(-1), object_weights.unsqueeze(-1)  # (P, C, 1), (P, C, N, 1)
+    if norm == "row":
+        pedestrian_scale = (1.0 + context_weight + object_weights.sum(-1)).reciprocal().unsqueeze(-1)  # (P, C, 1)
+        context_scale = (1.0 + context_weight).reciprocal().unsqueeze(-1)
+        object_scale = mask / (object_weights + 1.0)  # (P, C, N)
     else:
-        mixed = _mix(adjacency[:, :, :count] if star or rows_only else adjacency[:, :, :wanted], rows, objects)
-        if rows_only:
-            return mixed @ weight, None
-        mixed_rows = mixed[:, :, :count] @ weight
-        pedestrian, objects = rows[:, :, :1] @ weight, objects @ weight
-    if not star:
-        if mixed is None:
-            return mixed_rows, _mix(adjacency[:, :, count:], rows, objects)
-        return mixed_rows, mixed[:, :, count:] @ weight
-    # small coefficient views made contiguous, so the (P, C, N, H) results get a contiguous, vectorised layout
-    diagonal = torch.diagonal(adjacency, dim1=-2, dim2=-1)[:, :, count:].unsqueeze(-1).contiguous()  # (P, C, N, 1)
-    to_pedestrian = adjacency[:, :, count:, :1].contiguous()  # (P, C, N, 1)
-    return mixed_rows, (to_pedestrian * pedestrian).addcmul_(diagonal, objects)  # (P, C, N, H), one allocation
+        pedestrian_scale = context_scale = None
+        object_scale = mask
+    raw, scale = objects, None  # the layer input's objects: scale (P, C, N) * raw, scale None: 1
+    for layer, weight in enumerate(weights):
+        last = layer == len(weights) - 1
+        coefficient = object_weights if scale is None else object_weights * scale  # (P, C, N)
+        neighbours = _object_terms(coefficient.unsqueeze(2), raw).squeeze(2)  # (P, C, H): sum_j w_j x_j
+        mixed_pedestrian = torch.addcmul(pedestrian + neighbours, context_w, context)
+        mixed_context = torch.addcmul(context, context_w, pedestrian)
+        if pedestrian_scale is not None:
+            mixed_pedestrian, mixed_context = mixed_pedestrian * pedestrian_scale, mixed_context * context_scale
+        if not last or keep_objects:
+            transformed = raw @ weight if scale is None else scale.unsqueeze(-1) * (raw @ weight)
+            raw = torch.addcmul(transformed, object_w, (pedestrian @ weight).unsqueeze(2))  # (P, C, N, H)
+            scale = object_scale.expand_as(object_weights)
+        pedestrian, context = mixed_pedestrian @ weight, mixed_context @ weight
+        if not last:
+            pedestrian, context, raw = F.relu(pedestrian), F.relu(context), raw.relu_()
+    rows = torch.stack([pedestrian, context], dim=2)
+    return rows, (scale.unsqueeze(-1) * raw if keep_objects else None)
 
 
 class OnlineGraphStep(nn.Module):
@@ -219,8 +265,10 @@ class OnlineGraphStep(nn.Module):
         rows = torch.cat([history, context_spatial.unsqueeze(1)], dim=1)  # (P, L + 1, 8)
         first = (rows.shape[1] - 1 - age.clamp(max=rows.shape[1] - 1)).long()  # (P, C): each chain's first row
         motion = chain_motion(rows, first, self.config.box_motion, self.config.ego_motion)  # (P, C, columns)
-        joined = torch.cat([standard.unsqueeze(1).expand(-1, self.chains, -1), motion], dim=-1)
-        return model.embed_pedestrian(joined)
+        linear = model.embed_pedestrian[0]  # Linear then ReLU: the features' half once per pedestrian
+        width = standard.shape[-1]
+        own = F.linear(standard, linear.weight[:, :width], linear.bias).unsqueeze(1)  # (P, 1, H)
+        return F.relu(own + F.linear(motion, linear.weight[:, width:]))
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Inputs in `input_names` order -> outputs in `output_names` order (see the class docstring)."""
@@ -284,8 +332,11 @@ class OnlineGraphStep(nn.Module):
         next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
 
         last = aggregated.gather(1, read.view(-1, 1, 1).expand(-1, 1, self.hidden)).squeeze(1)  # (P, H): oldest chain
-        seed = last.unsqueeze(1).expand(-1, config.horizon_frames, -1).contiguous()  # (P, K, H)
-        future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
+        if torch.onnx.is_in_onnx_export():
+            seed = last.unsqueeze(1).expand(-1, config.horizon_frames, -1).contiguous()  # (P, K, H)
+            future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
+        else:
+            future = _unroll(model.prediction_gru, last, config.horizon_frames)  # (P, K, H)
         if config.future_head == "switching":
             future_logits = switching_logits(model.observed_head(last), model.future_head(future))
         else:
@@ -306,7 +357,7 @@ class OnlineGraphStep(nn.Module):
         rows = [pedestrian_state.unsqueeze(2)]
         if context_state is not None:
             rows.append(context_state.unsqueeze(2))
-        adjacency = None
+        adjacency = star = None
         if model.has_edges:
             hidden = self.hidden
             weight, bias = model.edge_pedestrian.weight, model.edge_pedestrian.bias
@@ -319,29 +370,30 @@ class OnlineGraphStep(nn.Module):
             context_key = F.linear(model._standardise("context_spatial", context_spatial), weight[:, hidden:], bias)
             context_weight = torch.sigmoid((F.relu(keys + context_key.unsqueeze(1))
                                             * F.relu(model.edge_context(context_state))).sum(-1))  # (P, C)
-            edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (P, C, N+1)
-            chain_mask = mask.unsqueeze(1).expand(-1, chains, -1)  # (P, C, N)
-            if config.graph_type == "fully_connected":
+            if config.graph_type == "star":
+                star = (context_weight, object_weights)
+            else:
+                edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (P, C, N+1)
+                chain_mask = mask.unsqueeze(1).expand(-1, chains, -1)  # (P, C, N)
                 spatial_f = (spatial * mask_f).unsqueeze(1).expand(-1, chains, -1, -1)
                 pairs = model._pair_weights(context_state, object_state.unsqueeze(1).expand(-1, chains, -1, -1),
                                             spatial_f, context_spatial.unsqueeze(1).expand(-1, chains, -1))
                 adjacency = build_full_adjacency(edge_weights, pairs, chain_mask)
-            else:
-                adjacency = build_adjacency(edge_weights, chain_mask)
-            adjacency = normalise_adjacency(adjacency, config.adjacency_norm)  # (P, C, M, M)
-        layers = config.graph_layers if model.has_graph else 0
+                adjacency = normalise_adjacency(adjacency, config.adjacency_norm)  # (P, C, M, M)
+        weights = [model._graph_weight(layer) for layer in range(config.graph_layers if model.has_graph else 0)]
         keep_objects = bool(config.context_gru)
         rows = torch.cat(rows, dim=2)  # (P, C, R, H)
         objects = object_state.unsqueeze(1) if object_state is not None else None  # (P, 1, N, H): no chain axis yet
-        star = config.graph_type == "star"
-        for layer in range(layers):
-            weight = model._graph_weight(layer)
-            last = layer == layers - 1
+        if star is not None:
+            rows, objects = _star_layers(rows, objects, *star, mask_f.squeeze(-1).unsqueeze(1), weights,
+                                         config.adjacency_norm, keep_objects)
+        for layer, weight in enumerate(weights if star is None else []):
+            last = layer == len(weights) - 1
             if adjacency is None:
                 rows = rows @ weight
                 objects = None if objects is None else objects @ weight
             else:
-                rows, objects = _layer(adjacency, rows, objects, weight, star, last and not keep_objects)
+                rows, objects = _layer(adjacency, rows, objects, weight, last and not keep_objects)
             if not last:
                 rows = F.relu(rows)
                 objects = None if objects is None else objects.relu_()  # a fresh tensor after every layer

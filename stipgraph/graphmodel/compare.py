@@ -1,0 +1,125 @@
+"""Two cross-validations of the same windows -> the paired difference of every metric, with a video-bootstrap
+95% interval.
+
+Both models' out-of-fold predictions are scored on the same bootstrap draws of videos (the same windows,
+videos and seeds), so the interval of first - second says whether one model beats the other on these
+videos, which two overlapping intervals of their own cannot: videos that are hard for one are mostly
+hard for the other, and that shared part cancels in the difference. A difference whose interval holds
+zero is no difference shown.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stipgraph.errors import InputError
+from stipgraph.graphmodel.bootstrap import DRAWS, combine, differences, metric_replicates, summarise
+from stipgraph.graphmodel.cv import POOLED_FILE
+
+
+@dataclass
+class Pooled:
+    """One cross-validation's scored windows: keys (W,), labels, probabilities per repeat (R, W[, K])."""
+
+    name: str
+    keys: list[tuple[str, str, int]]
+    labels: np.ndarray
+    prob: np.ndarray
+    videos: np.ndarray
+    onset: np.ndarray
+    value: dict[str, Any]
+
+
+def load_pooled(json_path: Path) -> Pooled:
+    """A `stipgraph cv` JSON and the pooled.npz its folds folder holds (for a cross-validation run before cv
+    wrote one, rerunning its command only rescores the finished folds and writes it)."""
+    json_path = Path(json_path)
+    try:
+        result = json.loads(json_path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise InputError(f"cannot read the cross-validation: {error}", path=json_path) from None
+    if not isinstance(result, dict) or "value" not in result:
+        raise InputError("not a `stipgraph cv` JSON (no pooled value)", path=json_path)
+    candidates = [Path(result["pooled_file"])] if result.get("pooled_file") else []
+    candidates.append(json_path.with_suffix(".folds") / POOLED_FILE)
+    path = next((candidate for candidate in candidates if candidate.is_file()), None)
+    if path is None:
+        raise InputError(f"no {POOLED_FILE} beside this cross-validation; run its `stipgraph cv` command again "
+                         "(finished folds are only rescored) to write it", path=json_path)
+    with np.load(path) as data:
+        keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
+                        data["window_start"].astype(int).tolist()))
+        return Pooled(name=json_path.stem, keys=keys, labels=data["labels"], prob=data["prob"],
+                      videos=data["videos"], onset=data["onset"], value=result["value"])
+
+
+def _point_differences(first: dict[str, Any], second: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in first.items():
+        other = second.get(key)
+        if isinstance(value, dict) and isinstance(other, dict):
+            out[key] = _point_differences(value, other)
+        elif isinstance(value, (int, float)) and isinstance(other, (int, float)) and not isinstance(value, bool):
+            out[key] = float(value) - float(other)
+    return out
+
+
+def paired(first: Pooled, second: Pooled, draws: int = DRAWS) -> dict[str, Any]:
+    """first - second: `value`, the difference of the pooled metrics; `difference`, each metric's paired
+    bootstrap {"mean", "ci95"} (repeats paired one to one, up to the fewer of the two)."""
+    if first.keys != second.keys:
+        raise InputError(f"{first.name} and {second.name} scored other windows (a different protocol, horizon, "
+                         "stride or cache); only cross-validations of the same windows pair")
+    if not np.array_equal(first.labels, second.labels):
+        raise InputError(f"{first.name} and {second.name} have other labels for the same windows")
+    repeats = min(len(first.prob), len(second.prob))
+    replicates = [differences(metric_replicates(first.labels, first.prob[r], first.videos, first.onset, draws, r),
+                              metric_replicates(second.labels, second.prob[r], second.videos, second.onset, draws, r))
+                  for r in range(repeats)]
+    return {"first": first.name, "second": second.name, "windows": len(first.keys), "repeats": repeats,
+            "draws": draws, "value": _point_differences(first.value, second.value),
+            "difference": summarise(combine(replicates))}
+
+
+def verdict(band: dict[str, Any] | None, higher_is_better: bool = True) -> str:
+    """'first', 'second' or 'none': which model the interval of first - second shows ahead, if any."""
+    if not band:
+        return "none"
+    low, high = band["ci95"]
+    if low > 0:
+        return "first" if higher_is_better else "second"
+    if high < 0:
+        return "second" if higher_is_better else "first"
+    return "none"
+
+
+METRICS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece",
+           "onset.auc", "onset.accuracy_mean", "crossing.accuracy_mean")
+"""The rows `stipgraph compare` prints; ece is the one where lower is better."""
+
+
+def lookup(block: dict[str, Any], key: str) -> Any:
+    """`onset.auc` style access into nested metric dicts (None where absent)."""
+    for part in key.split("."):
+        block = block.get(part) if isinstance(block, dict) else None
+    return block
+
+
+def table(result: dict[str, Any], first_value: dict[str, Any], second_value: dict[str, Any]) -> str:
+    """The printed comparison: per metric both pooled values, the difference with its interval, who is ahead."""
+    names = (result["first"], result["second"])
+    lines = [f"{'metric':24s} {names[0][:22]:>22s} {names[1][:22]:>22s}   first - second [95% paired]   ahead"]
+    for key in METRICS:
+        band = lookup(result["difference"], key)
+        a, b = lookup(first_value, key), lookup(second_value, key)
+        if band is None or a is None or b is None:
+            continue
+        ahead = {"first": names[0], "second": names[1], "none": "-"}[verdict(band, higher_is_better=key != "ece")]
+        low, high = band["ci95"]
+        lines.append(f"{key:24s} {a:22.4f} {b:22.4f}   {a - b:+.4f} [{low:+.4f}, {high:+.4f}]   {ahead}")
+    return "\n".join(lines)
