@@ -6,8 +6,9 @@ every protocol -> docs/results.md, its figures (docs/figures/) and the README's 
 
 Every figure is out of fold: each window is scored by a model that never saw its video (`stipgraph cv`,
 train and val videos pooled, the test split never read), with a 95% interval from a bootstrap over
-videos. Resumable: a finished cross-validation keeps its JSON and is not run again, and a killed one
-resumes at its next unfinished fold; rerun the same command. `--reduced` runs a small version on a
+videos, and the graph model's paired difference from each model (`stipgraph compare`). Resumable: a
+finished cross-validation keeps its JSON and is not run again, and a killed one resumes at its next
+unfinished fold; rerun the same command. `--reduced` runs a small version on a
 given cache (the test of this script).
 """
 
@@ -29,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # beside the script: i
 from machine import cpu_model  # noqa: E402
 
 from stipgraph.graphmodel import compare  # noqa: E402
+from stipgraph.graphmodel.cv import POOLED_FILE  # noqa: E402
 from stipgraph.graphmodel.recipes import RECIPES  # noqa: E402
 
 
@@ -84,6 +86,12 @@ def stipgraph(*args: str) -> None:
     print("$ stipgraph " + " ".join(args), file=sys.stderr, flush=True)
     env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ}  # idle torch threads sleep rather than spin on shared cores
     subprocess.run([sys.executable, "-m", "stipgraph", *args], check=True, env=env)
+
+
+def finished(path: Path) -> bool:
+    """A cross-validation's JSON and its pooled.npz are there (a cv from before cv wrote pooled.npz reruns, which
+    only rescores its finished folds)."""
+    return path.exists() and path.with_suffix(".folds").joinpath(POOLED_FILE).exists()
 
 
 def runs(reduced: bool) -> dict[str, list[str]]:
@@ -337,7 +345,7 @@ def main(argv: list[str] | None = None) -> None:
         seconds[name] = round(time.perf_counter() - begin, 1)
 
     commands = {name: " ".join(options) for name, options in selected.items()}
-    todo = [(name, options) for name, options in selected.items() if not (args.out / "cv" / f"{name}.json").exists()]
+    todo = [(name, options) for name, options in selected.items() if not finished(args.out / "cv" / f"{name}.json")]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # each job is a `stipgraph cv` process of its own
         for done in [pool.submit(cross_validate, name, options) for name, options in todo]:
             done.result()

@@ -1,6 +1,7 @@
 """`stipgraph export`: the online step of a graph run as TorchScript and ONNX; both reproduce PyTorch within
 1e-4 on the example written beside the file (keys = the file's input and output names) and on another number
-of pedestrians; one-line refusals (a model without an online step, onnx missing, an unknown format)."""
+of pedestrians and object slots; one-line refusals (a model without an online step, onnx or onnxruntime missing,
+an unknown format)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ from click.testing import CliRunner
 from support.online_runs import train_run
 
 from stipgraph.cli import main
+from stipgraph.errors import InputError
 from stipgraph.export import example_inputs, example_path, online_step
+from stipgraph.online import OnlinePredictor
 
 torch.set_num_threads(1)
 
@@ -81,6 +84,12 @@ def test_onnx_reproduces_pytorch(run_dir, tmp_path):
     _, named, expected = reference(run_dir, 5, 1)
     found = session.run(outputs, {name: value.numpy() for name, value in named.items()})
     assert_close(dict(zip(outputs, found)), expected)
+    step, run = online_step(run_dir)  # more object slots than the run's: the slots axis is dynamic too
+    more = step.example_inputs(4, max(int(run.config.get("max_objects") or 1), 1) + 3, seed=2)
+    with torch.inference_mode():
+        expected = dict(zip(step.output_names, (value.numpy() for value in step(*more.values()))))
+    found = session.run(outputs, {name: value.numpy() for name, value in more.items()})
+    assert_close(dict(zip(outputs, found)), expected)
 
 
 def one_line_failure(result, needle):
@@ -100,6 +109,9 @@ def test_refusals(run_dir, tiny_cache, tmp_path, monkeypatch):
     one_line_failure(invoke("export", "--checkpoint", run_dir, "--format", "onnx", "--out", tmp_path / "m.onnx"),
                      "needs the onnx package")
     assert not (tmp_path / "m.onnx").exists() and not (tmp_path / "c.pt").exists()
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnxruntime" else real(name, *a))
+    with pytest.raises(InputError, match="needs the onnxruntime package"):
+        OnlinePredictor.load(run_dir, 1920, 1080, onnxruntime=True)
 
 
 def test_the_package_imports_without_onnx():
