@@ -91,6 +91,9 @@ def test_teacher_loss_trains_each_branch_on_its_own_windows():
     torch.testing.assert_close(loss.detach(), expected)
     mixed = loss_of(onset_weight=1.0, switching_loss="mixed")(outputs(switching=True), data)
     assert not math.isclose(mixed.item(), expected.item())
+    weighted = loss_of(onset_weight=3.0, switching_loss="teacher")(outputs(switching=True), data).detach()
+    start_term = F.binary_cross_entropy_with_logits(started[:2], data["future"][:2])
+    torch.testing.assert_close(weighted, expected + 2.0 * start_term)  # the start branch's term counts 3 times
 
 
 def test_teacher_loss_trains_the_start_branch_of_a_window_whose_last_state_is_unknown():

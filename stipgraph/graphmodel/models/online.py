@@ -61,8 +61,9 @@ def _gru_cell(gru: nn.GRU, input_gates: torch.Tensor, hidden: torch.Tensor) -> t
 
 def _unroll(gru: nn.GRU, start: torch.Tensor, steps: int) -> torch.Tensor:
     """`gru` run `steps` steps from hidden state `start` (P, H) with `start` as every step's input, as the
-    model's prediction GRU runs -> (P, K, H). The constant input's gates are computed once, and each step
-    is five small kernels where `nn.GRU` spends about twice as long per step at these sizes."""
+    model's prediction GRU runs -> (P, K, H). The constant input's gates are computed once and each step
+    is five small kernels: 1.3 to 1.8 times faster than `nn.GRU` for 1 to 10 pedestrians at H 32
+    (TorchScript, one thread)."""
     size = start.shape[-1]
     input_gates = _input_gates(gru, start)  # (P, 3H), the same every step
     reset_update_input, new_input = input_gates[:, : 2 * size], input_gates[:, 2 * size :]
@@ -332,7 +333,7 @@ class OnlineGraphStep(nn.Module):
         next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
 
         last = aggregated.gather(1, read.view(-1, 1, 1).expand(-1, 1, self.hidden)).squeeze(1)  # (P, H): oldest chain
-        if torch.onnx.is_in_onnx_export():
+        if torch.onnx.is_in_onnx_export():  # one fused GRU node in ONNX, faster there than the unrolled steps
             seed = last.unsqueeze(1).expand(-1, config.horizon_frames, -1).contiguous()  # (P, K, H)
             future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
         else:

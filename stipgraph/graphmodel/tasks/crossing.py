@@ -81,8 +81,9 @@ class WindowLoss:
     """Future + observed_weight * observed + aux_weight * auxiliary BCE; crossing terms class-balanced.
 
     With `onset_weight` w != 1 the future term is a weighted mean in which each onset window (one
-    not crossing at its last observed frame) counts w times: onset is derived from targets, so
-    it only weighs the loss and never reaches the model.
+    not crossing at its last observed frame) counts w times (with the switching head's teacher
+    loss: the start branch's term counts w times): onset is derived from targets, so it only
+    weighs the loss and never reaches the model.
 
     Without `aux_weights` the auxiliary term is one BCE pooled over every known auxiliary target;
     with them it is the sum of per-name BCEs weighted by `config.aux_loss_weights` (total aux_weight).
@@ -109,7 +110,8 @@ class WindowLoss:
         last, known = batch["observed"][:, -1], batch["observed_mask"][:, -1]  # (B,)
         crossing = (known & (last == 1))[:, None].expand_as(future)
         onset = ~crossing
-        loss = masked_bce(started, future, onset, self.future_pos) + masked_bce(stayed, future, crossing, None)
+        loss = (self.onset_weight * masked_bce(started, future, onset, self.future_pos)
+                + masked_bce(stayed, future, crossing, None))
         return loss + masked_bce(out["now_logits"].squeeze(-1), last, known, self.observed_pos)
 
     def __call__(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
