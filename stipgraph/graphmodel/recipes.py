@@ -10,11 +10,12 @@ from typing import Any
 RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "cv": {
         "graph": {
-            # the two-state head trained branch by branch, box and ego-compensated motion, the pedestrian's
-            # own state beside the graph's, neighbourhood dropout, a smaller and more regularised network
-            "paper": {"epochs": 8, "future_head": "switching", "switching_loss": "teacher", "ego_motion": True,
-                      "box_motion": True, "pedestrian_skip": True, "neighbour_dropout": 0.5, "hidden_size": 32,
-                      "edge_dim": 16, "dropout": 0.3, "weight_decay": 0.001, "input_noise": 0.1,
+            # the two-state head trained branch by branch, its start branch weighted 6 times, box and
+            # ego-compensated motion, the pedestrian's own state beside the graph's, neighbourhood dropout,
+            # a smaller and more regularised network
+            "paper": {"epochs": 8, "future_head": "switching", "switching_loss": "teacher", "onset_weight": 6.0,
+                      "ego_motion": True, "box_motion": True, "pedestrian_skip": True, "neighbour_dropout": 0.5,
+                      "hidden_size": 32, "edge_dim": 16, "dropout": 0.3, "weight_decay": 0.001, "input_noise": 0.1,
                       "node_dropout": 0.2, "aux_weight": 1.0, "observed_weight": 2.0},
             # the paper's network with box and ego-compensated motion
             "benchmark": {"epochs": 15, "ego_motion": True, "box_motion": True},
