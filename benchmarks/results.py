@@ -277,10 +277,13 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "`stipgraph/graphmodel/recipes.py`), spelled out in their options. Those settings were chosen on these "
         "same folds among a dozen variants of the graph model (epochs, the switching head and its loss, box and "
         "ego-compensated motion, the pedestrian skip, neighbourhood and node dropout, network size, denser "
-        "training windows), so the graph rows carry a little selection optimism; every other model runs at its "
-        "defaults. Under the paper protocol the recipe is the two-state head trained branch by branch with "
-        "motion inputs and strong regularisation; under the benchmark protocol it is the paper's network with "
-        "the two motion inputs (the paper-protocol recipe did much worse on JAAD_beh).",
+        "training windows, the start branch's weight 1, 3, 6 or 12), so the graph rows carry a little selection "
+        "optimism; every other model runs at its defaults. Under the paper protocol the recipe is the two-state "
+        "head trained branch by branch, its start branch weighted 6 times, with motion inputs and strong "
+        "regularisation; under the benchmark protocol it is the paper's network with the two motion inputs (the "
+        "paper-protocol recipe did much worse on JAAD_beh). The intervals resample videos, not training runs: "
+        "three training seeds (0, 1, 2) of the graph at 30 frames before the start-branch weight spanned 0.008 of "
+        "accuracy_mean, 0.009 of AUC and 0.009 of onset AUC.",
         "",
     ]
     for protocol in (*PROTOCOLS, "paper_h60"):

@@ -91,6 +91,8 @@ def test_compare_refuses_other_windows_and_a_missing_pooled_file(split_cache, tm
     runner = CliRunner()
     done = runner.invoke(main, ["compare", str(tmp_path / "h6" / "cv.json"), str(tmp_path / "h4" / "cv.json")])
     assert done.exit_code == 2 and "other windows" in done.output
-    (tmp_path / "h4" / "folds" / "pooled.npz").unlink()
+    (tmp_path / "h4" / "folds" / "pooled.npz").replace(tmp_path / "h6" / "folds" / "pooled.npz")
     done = runner.invoke(main, ["compare", str(tmp_path / "h6" / "cv.json"), str(tmp_path / "h4" / "cv.json")])
+    assert done.exit_code == 2 and "belongs to another one" in done.output  # h6's file replaced by h4's
+    done = runner.invoke(main, ["compare", str(tmp_path / "h4" / "cv.json"), str(tmp_path / "h6" / "cv.json")])
     assert done.exit_code == 2 and "no pooled.npz" in done.output and "cv.json" in done.output

@@ -45,8 +45,9 @@ def load_pooled(json_path: Path) -> Pooled:
         raise InputError(f"cannot read the cross-validation: {error}", path=json_path) from None
     if not isinstance(result, dict) or "value" not in result:
         raise InputError("not a `stipgraph cv` JSON (no pooled value)", path=json_path)
-    candidates = [Path(result["pooled_file"])] if result.get("pooled_file") else []
-    candidates.append(json_path.with_suffix(".folds") / POOLED_FILE)
+    candidates = [json_path.with_suffix(".folds") / POOLED_FILE]  # beside the JSON first: it moves with it
+    if result.get("pooled_file"):
+        candidates.append(Path(result["pooled_file"]))  # where `--out` put the folds
     path = next((candidate for candidate in candidates if candidate.is_file()), None)
     if path is None:
         raise InputError(f"no {POOLED_FILE} beside this cross-validation; run its `stipgraph cv` command again "
@@ -54,6 +55,9 @@ def load_pooled(json_path: Path) -> Pooled:
     with np.load(path) as data:
         keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
                         data["window_start"].astype(int).tolist()))
+        if len(keys) != result.get("windows"):
+            raise InputError(f"{path} holds {len(keys)} windows where the cross-validation scored "
+                             f"{result.get('windows')}: it belongs to another one", path=json_path)
         return Pooled(name=json_path.stem, keys=keys, labels=data["labels"], prob=data["prob"],
                       videos=data["videos"], onset=data["onset"], value=result["value"])
 
