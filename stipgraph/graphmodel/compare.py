@@ -117,6 +117,8 @@ def lookup(block: dict[str, Any], key: str) -> Any:
 def table(result: dict[str, Any], first_value: dict[str, Any], second_value: dict[str, Any]) -> str:
     """The printed comparison: per metric both pooled values, the difference with its interval, who is ahead."""
     names = (result["first"], result["second"])
+    if names[0] == names[1]:  # two folders' runs of one name
+        names = ("first", "second")
     lines = [f"{'metric':24s} {names[0][:22]:>22s} {names[1][:22]:>22s}   first - second [95% paired]   ahead"]
     for key in METRICS:
         band = lookup(result["difference"], key)
