@@ -282,8 +282,8 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "head trained branch by branch, its start branch weighted 6 times, with motion inputs and strong "
         "regularisation; under the benchmark protocol it is the paper's network with the two motion inputs (the "
         "paper-protocol recipe did much worse on JAAD_beh). The intervals resample videos, not training runs: "
-        "three training seeds (0, 1, 2) of the graph at 30 frames before the start-branch weight spanned 0.008 of "
-        "accuracy_mean, 0.009 of AUC and 0.009 of onset AUC.",
+        "the graph row at 30 frames with the previous recipe (no start-branch weight) run with `--seed 0`, `1` and "
+        "`2` spanned 0.008 of accuracy_mean, 0.009 of AUC and 0.009 of onset AUC.",
         "",
     ]
     for protocol in (*PROTOCOLS, "paper_h60"):
