@@ -113,12 +113,7 @@ def _recipe(options: list[str] | dict[str, list[str]], protocol: str) -> list[st
 
 def value(result: dict[str, Any], key: str) -> tuple[float | None, list[float] | None]:
     """(pooled out-of-fold value, 95% interval) of a metric key, `onset.auc` style for a subset's."""
-    point, bands = result["value"], result["metrics"]
-    for part in key.split(".")[:-1]:
-        point, bands = point.get(part) or {}, bands.get(part) or {}
-    name = key.split(".")[-1]
-    band = bands.get(name) or {}
-    return point.get(name), band.get("ci95")
+    return compare.lookup(result["value"], key), (compare.lookup(result["metrics"], key) or {}).get("ci95")
 
 
 def cell(result: dict[str, Any], key: str) -> str:
@@ -202,9 +197,8 @@ def paired_table(pairs: dict[str, dict[str, Any]]) -> str:
     for name, comparison in pairs.items():
         protocol = protocol_of(name)
         for key in HEADLINE[protocol]:
-            band = compare.lookup(comparison["difference"], key)
-            ahead = {"first": "graph", "second": comparison["second"].removeprefix(protocol + "_"),
-                     "none": "-"}[compare.verdict(band)]
+            ahead = compare.ahead(compare.lookup(comparison["difference"], key), "graph",
+                                  comparison["second"].removeprefix(protocol + "_"))
             lines.append(f"| {TITLES[protocol]} | {name.removeprefix(protocol + '_')} | {NAMES.get(key, key)} | "
                          f"{difference_cell(comparison, key)} | {ahead} |")
     return "\n".join(lines)

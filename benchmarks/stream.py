@@ -92,7 +92,7 @@ class Runner:
         self.rows = torch.arange(count) * 7 + 3 * args.obs  # staggered tracks, all past T rows
         self.function = self.online
         if variant == "onnxruntime":
-            self.function = OnnxRuntimeStep(self.online, threads=args.threads, objects=args.objects)
+            self.function = OnnxRuntimeStep(self.online, threads=args.threads)
         if variant == "torchscript":
             with warnings.catch_warnings(), torch.inference_mode():
                 warnings.simplefilter("ignore")

@@ -68,7 +68,8 @@ def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: P
 
 
 def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
-    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number of pedestrians;
+    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number of pedestrians and
+    object slots;
     an InputError names the missing package when onnx or onnxscript is not installed."""
     missing = [name for name in ("onnx", "onnxscript") if importlib.util.find_spec(name) is None]
     if missing:

@@ -102,6 +102,11 @@ def verdict(band: dict[str, Any] | None, higher_is_better: bool = True) -> str:
     return "none"
 
 
+def ahead(band: dict[str, Any] | None, first: str, second: str, higher_is_better: bool = True) -> str:
+    """The name of the model the interval of first - second shows ahead, or '-'."""
+    return {"first": first, "second": second, "none": "-"}[verdict(band, higher_is_better)]
+
+
 METRICS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece",
            "onset.auc", "onset.accuracy_mean", "crossing.accuracy_mean")
 """The rows `stipgraph compare` prints; ece is the one where lower is better."""
@@ -125,7 +130,7 @@ def table(result: dict[str, Any], first_value: dict[str, Any], second_value: dic
         a, b = lookup(first_value, key), lookup(second_value, key)
         if band is None or a is None or b is None:
             continue
-        ahead = {"first": names[0], "second": names[1], "none": "-"}[verdict(band, higher_is_better=key != "ece")]
+        leader = ahead(band, *names, higher_is_better=key != "ece")
         low, high = band["ci95"]
-        lines.append(f"{key:24s} {a:22.4f} {b:22.4f}   {a - b:+.4f} [{low:+.4f}, {high:+.4f}]   {ahead}")
+        lines.append(f"{key:24s} {a:22.4f} {b:22.4f}   {a - b:+.4f} [{low:+.4f}, {high:+.4f}]   {leader}")
     return "\n".join(lines)

@@ -100,7 +100,7 @@ class OnlinePredictor:
         elif self.step is not None and onnxruntime:
             if self.device.type != "cpu":
                 raise InputError(f"the onnxruntime step runs on the CPU, not {self.device}")
-            self._run_step = OnnxRuntimeStep(self.step, objects=self.max_objects)
+            self._run_step = OnnxRuntimeStep(self.step)
         self.buffer = None if self.step is not None else WindowBuffer(run, self.obs_frames, self.max_objects,
                                                                        width, height)
         self.tracks: dict[str, TrackState] = {}

@@ -23,7 +23,7 @@ class OnnxRuntimeStep:
     """`step` exported to ONNX and loaded in an onnxruntime session of `threads` threads: call it with the
     step's inputs (torch tensors, `step.input_names` order) for its outputs as torch tensors."""
 
-    def __init__(self, step: OnlineGraphStep, threads: int = 1, objects: int = 3):
+    def __init__(self, step: OnlineGraphStep, threads: int = 1):
         if importlib.util.find_spec("onnxruntime") is None:
             raise InputError("the onnxruntime runtime needs the onnxruntime package (pip install onnxruntime, "
                              "or the onnx or dev extras)")
@@ -32,7 +32,7 @@ class OnnxRuntimeStep:
         self.input_names, self.output_names = step.input_names, step.output_names
         with tempfile.TemporaryDirectory() as folder:
             path = Path(folder) / "step.onnx"
-            write_onnx(step, tuple(step.example_inputs(2, objects).values()), path)
+            write_onnx(step, tuple(step.example_inputs(2, 3).values()), path)  # any P and N run: both axes dynamic
             options = onnxruntime.SessionOptions()
             options.intra_op_num_threads = options.inter_op_num_threads = int(threads)
             options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL

@@ -388,16 +388,17 @@ class OnlineGraphStep(nn.Module):
         if star is not None:
             rows, objects = _star_layers(rows, objects, *star, mask_f.squeeze(-1).unsqueeze(1), weights,
                                          config.adjacency_norm, keep_objects)
-        for layer, weight in enumerate(weights if star is None else []):
-            last = layer == len(weights) - 1
-            if adjacency is None:
-                rows = rows @ weight
-                objects = None if objects is None else objects @ weight
-            else:
-                rows, objects = _layer(adjacency, rows, objects, weight, last and not keep_objects)
-            if not last:
-                rows = F.relu(rows)
-                objects = None if objects is None else objects.relu_()  # a fresh tensor after every layer
+        else:
+            for layer, weight in enumerate(weights):
+                last = layer == len(weights) - 1
+                if adjacency is None:
+                    rows = rows @ weight
+                    objects = None if objects is None else objects @ weight
+                else:
+                    rows, objects = _layer(adjacency, rows, objects, weight, last and not keep_objects)
+                if not last:
+                    rows = F.relu(rows)
+                    objects = None if objects is None else objects.relu_()  # a fresh tensor after every layer
         parts = list(rows.expand(-1, chains, -1, -1).unbind(2))
         if keep_objects:
             pooled, _ = masked_pool(objects.expand(-1, chains, -1, -1), mask_f.unsqueeze(1))  # (P, C, H)
