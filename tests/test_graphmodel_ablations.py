@@ -21,7 +21,7 @@ from stipgraph.graphmodel.models.layers import (
     pairwise_spatial,
     switching_logits,
 )
-from stipgraph.graphmodel.models.motion import box_motion, ego_motion
+from stipgraph.graphmodel.models.motion import _asinh, box_motion, chain_motion, ego_motion
 from stipgraph.graphmodel.options import train_config
 from stipgraph.graphmodel.rundir import initialise_from
 from stipgraph.protocols import AUX_NAMES
@@ -392,6 +392,27 @@ def test_ego_motion_removes_the_drift_of_a_standing_pedestrian_and_measures_a_wa
     model = model_of(ego_motion=True, pedestrian_skip=True)
     assert model.embed_pedestrian[0].in_features == 6 + 18
     assert model.aggregate_gru.input_size == 3 * model.config.hidden_size
+
+
+@pytest.mark.parametrize("box, ego", [(True, False), (False, True), (True, True)])
+def test_chain_motion_is_each_chain_window_s_motion_at_its_last_frame(box, ego):
+    generator = torch.Generator().manual_seed(4)
+    rows = torch.rand(3, 45, 8, generator=generator) * 0.2 - torch.tensor([0.3, 0.5, 0.6, 0.2, 0, 0, 0, 0])
+    first = torch.randint(0, 45, (3, 12), generator=generator)  # a history longer than every lag (T > 30)
+    first[:, 0] = 0  # the whole history, and
+    first[:, 1] = 44  # a window of the last row alone
+    got = chain_motion(rows, first, box, ego)
+    for p in range(3):
+        for c in range(12):
+            window = rows[p : p + 1, int(first[p, c]) :]
+            expected = torch.cat(([box_motion(window)[0, -1]] if box else []) + ([ego_motion(window)[0, -1]] if ego else []))
+            torch.testing.assert_close(got[p, c], expected, atol=1e-5, rtol=1e-5)
+
+
+def test_asinh_of_an_onnx_export_is_asinh(monkeypatch):
+    values = torch.cat([torch.linspace(-60.0, 60.0, 2001), torch.linspace(-1e-3, 1e-3, 101)])
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+    torch.testing.assert_close(_asinh(values), torch.asinh(values), atol=1e-6, rtol=1e-6)
 
 
 def test_neighbour_dropout_hides_the_whole_neighbourhood_in_training_only():

@@ -74,13 +74,22 @@ def ego_lateral(now: Terms, then: Terms) -> torch.Tensor:
     return (now[0] - then[0] - drift) / now[1]
 
 
+def _asinh(values: torch.Tensor) -> torch.Tensor:
+    """asinh; in an ONNX export as sign(x) log(|x| + sqrt(x^2 + 1)), within 3e-7 of it and twice as fast in
+    onnxruntime, whose Asinh kernel is not vectorised (about 90 us for 10 pedestrians' chains)."""
+    if not torch.onnx.is_in_onnx_export():
+        return torch.asinh(values)
+    size = values.abs()
+    return torch.sign(values) * torch.log(size + torch.sqrt(size * size + 1.0))
+
+
 def _ego_columns(speeds: torch.Tensor, toward: torch.Tensor, summed: torch.Tensor,
                  summed_size: torch.Tensor) -> torch.Tensor:
     """speeds (..., lags), the rest (...) -> asinh of [speed, toward * speed, |speed|] per lag, then the sums."""
     toward = toward.unsqueeze(-1)
     per_lag = torch.stack([speeds, toward * speeds, speeds.abs()], dim=-1).flatten(-2)  # (..., 3 * lags), lag-major
     sums = torch.stack([summed, toward.squeeze(-1) * summed, summed_size], dim=-1)
-    return torch.asinh(torch.cat([per_lag, sums], dim=-1))
+    return _asinh(torch.cat([per_lag, sums], dim=-1))
 
 
 def _per_second(lags: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
@@ -106,34 +115,68 @@ def ego_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = EGO_MOTION
     return _ego_columns(speeds, toward, steps.cumsum(1), steps.abs().cumsum(1))
 
 
+ROW_TERMS = ("centre_x", "centre_y", "offset_x", "offset_y", "width", "height", "log_width", "log_height",
+             "abs_offset_x", "steps", "step_sizes")
+"""Columns of `_row_table`: the per-row terms both motions difference, then the ego steps' running sums."""
+_COLUMN = {name: index for index, name in enumerate(ROW_TERMS)}
+_BOX_STATIC = [_COLUMN[name] for name in ("offset_x", "offset_y", "log_width", "log_height")]
+_BOX_TRACKED = [_COLUMN[name] for name in ("offset_x", "log_height", "abs_offset_x", "offset_y")]
+
+
+def _row_table(rows: torch.Tensor, ego: bool) -> torch.Tensor:
+    """rows (P, R, 8) -> (P, R, 9 or 11) of ROW_TERMS, with the arithmetic of `box_terms` and `ego_terms`
+    (so each column is bit-identical to theirs) and, with `ego`, the running sums of the frame steps'
+    sideways motion and of its size from the first row."""
+    box = _boxes(rows)
+    low, high = box[..., :2], box[..., 2:]
+    half = (low + high) / 2
+    offset = half - 0.5
+    extent = (high - low).clamp(min=1e-3)
+    table = torch.cat([half, offset, extent, extent.log(), offset[..., :1].abs()], dim=-1)  # (P, R, 9)
+    if not ego:
+        return table
+    steps = F.pad(_lateral(table[:, 1:], table[:, :-1], table[:, 1:]), (1, 0))  # (P, R): zero at the first row
+    return torch.cat([table, torch.stack([steps, steps.abs()], dim=-1).cumsum(1)], dim=-1)
+
+
+def _lateral(now: torch.Tensor, then: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """`ego_lateral` on `_row_table` rows (..., >= 9), broadcasting: the same operations on the same columns."""
+    change = now[..., :9] - then[..., :9]
+    drift = (now[..., _COLUMN["offset_x"]] + then[..., _COLUMN["offset_x"]]) / 2 * change[..., _COLUMN["log_height"]]
+    return (change[..., _COLUMN["centre_x"]] - drift) / scale[..., _COLUMN["height"]]
+
+
 def chain_motion(rows: torch.Tensor, first: torch.Tensor, box: bool, ego: bool) -> torch.Tensor:
     """The motion inputs at the last of `rows` (P, L + 1, 8) for chains whose windows start at row `first`
     (P, C) of them -> (P, C, box and/or ego columns): `box_motion` and `ego_motion` of each chain's window
-    at its last frame, reading only the rows each lag needs (no window is rebuilt), all lags in one gather."""
+    at its last frame, reading only the rows each lag needs (no window is rebuilt).
+
+    Every per-row term is computed once in one table, and one gather reads each chain's row at every lag
+    of both motions and at its first row (the running sums' start): bit-identical to computing the two
+    motions' terms apart, with a fifth fewer kernels for the motion in an exported step.
+    """
     current = rows.shape[1] - 1
     batch, chains = first.shape
+    lags = sorted(set(BOX_MOTION_LAGS if box else ()) | set(EGO_MOTION_LAGS if ego else ()))
+    table = _row_table(rows, ego)  # (P, L + 1, D)
+    width = table.shape[-1]
+    back = torch.tensor(lags + [current + 1], device=first.device)  # the last: before every row, so `first`
+    earlier = torch.maximum(first.unsqueeze(-1), current - back)  # (P, C, lags + 1)
+    offsets = torch.arange(batch, device=first.device).view(-1, 1, 1) * table.shape[1]  # rows of the flat table
+    then = table.reshape(-1, width).index_select(0, (earlier + offsets).flatten()).view(batch, chains, len(back), width)
+    now = table[:, -1:].unsqueeze(1)  # (P, 1, 1, D)
     columns = []
-
-    def lagged_rows(values: torch.Tensor, lags: tuple[int, ...]) -> torch.Tensor:
-        """values (P, L + 1, D) at each chain's row `lag` before the last, or its first row -> (P, C, lags, D)."""
-        earlier = torch.maximum(first.unsqueeze(-1), current - torch.tensor(lags, device=first.device))  # (P, C, lags)
-        offsets = torch.arange(batch, device=first.device).view(-1, 1, 1) * values.shape[1]  # rows of the flat table
-        found = values.reshape(-1, values.shape[-1]).index_select(0, (earlier + offsets).flatten())
-        return found.view(batch, chains, len(lags), values.shape[-1])
-
     if box:
-        static, tracked = box_terms(rows)  # (P, L + 1, 4) each
-        columns.append(static[:, -1:].expand(-1, chains, -1))
-        change = tracked[:, -1:].unsqueeze(1) - lagged_rows(tracked, BOX_MOTION_LAGS)  # (P, C, lags, 4)
+        picked = torch.tensor([lags.index(lag) for lag in BOX_MOTION_LAGS], device=first.device)
+        tracked = torch.tensor(_BOX_TRACKED, device=first.device)
+        change = now.index_select(3, tracked) - then.index_select(2, picked).index_select(3, tracked)  # (P, C, lags, 4)
+        static = torch.tensor(_BOX_STATIC, device=first.device)
+        columns.append(now[:, :, 0].index_select(2, static).expand(-1, chains, -1))
         columns.append((change * _per_second(BOX_MOTION_LAGS, change).view(-1, 1)).flatten(-2))
     if ego:
-        terms = torch.stack(ego_terms(rows), dim=-1)  # (P, L + 1, 4)
-        now = tuple(terms[:, -1:, None, index] for index in range(4))  # (P, 1, 1) each: broadcast
-        then = lagged_rows(terms, EGO_MOTION_LAGS).unbind(-1)  # (P, C, lags) each
-        speeds = ego_lateral(now, then)
-        speeds = speeds * _per_second(EGO_MOTION_LAGS, speeds)
-        steps = F.pad(ego_lateral(tuple(terms[:, 1:].unbind(-1)), tuple(terms[:, :-1].unbind(-1))), (1, 0))
-        sums = torch.stack([steps.cumsum(1), steps.abs().cumsum(1)], dim=-1)  # (P, L + 1, 2): a chain's are differences
-        sums = sums[:, -1:] - sums.gather(1, first.unsqueeze(-1).expand(-1, -1, 2))  # (P, C, 2)
-        columns.append(_ego_columns(speeds, -torch.sign(now[3].squeeze(-1)), sums[..., 0], sums[..., 1]))
+        picked = torch.tensor([lags.index(lag) for lag in EGO_MOTION_LAGS], device=first.device)
+        speeds = _lateral(now, then.index_select(2, picked), now) * _per_second(EGO_MOTION_LAGS, rows)  # (P, C, lags)
+        sums = now[:, :, 0, 9:] - then[:, :, -1, 9:]  # (P, C, 2): steps summed from each chain's first row
+        toward = -torch.sign(now[:, :, 0, _COLUMN["offset_x"]])  # (P, 1)
+        columns.append(_ego_columns(speeds, toward, sums[..., 0], sums[..., 1]))
     return torch.cat(columns, dim=-1)
