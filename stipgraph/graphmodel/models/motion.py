@@ -21,7 +21,6 @@ EGO_MOTION_LAGS = (1, 5, 10, 20, 29)
 """Frame lags of `ego_motion`'s speeds."""
 EGO_MOTION_DIM = 3 * len(EGO_MOTION_LAGS) + 3
 """Columns of `ego_motion`."""
-Terms = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def _boxes(context_spatial: torch.Tensor) -> torch.Tensor:
@@ -30,14 +29,27 @@ def _boxes(context_spatial: torch.Tensor) -> torch.Tensor:
     return image - context_spatial[..., :4]
 
 
-def box_terms(context_spatial: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per row (..., 8) -> (static (..., 4): centre offset x, y from the image centre, log width, log height;
-    tracked (..., 4): x offset, log height, |x offset|, y offset, the terms `box_motion` differences)."""
+ROW_TERMS = ("centre_x", "centre_y", "offset_x", "offset_y", "width", "height", "log_width", "log_height",
+             "abs_offset_x")
+"""Columns of `row_terms`: what both motions difference, per row."""
+_COLUMN = {name: index for index, name in enumerate(ROW_TERMS)}
+_BOX_STATIC = (_COLUMN["offset_x"], _COLUMN["offset_y"], _COLUMN["log_width"], _COLUMN["log_height"])
+_BOX_TRACKED = (_COLUMN["offset_x"], _COLUMN["log_height"], _COLUMN["abs_offset_x"], _COLUMN["offset_y"])
+
+
+def row_terms(context_spatial: torch.Tensor) -> torch.Tensor:
+    """Per row (..., 8) -> (..., 9) ROW_TERMS: the box's centre, its offset from the image centre, its width
+    and height (at least 1e-3), their logs and |x offset|."""
     box = _boxes(context_spatial)
-    offset = (box[..., :2] + box[..., 2:]) / 2 - 0.5
-    size = (box[..., 2:] - box[..., :2]).clamp(min=1e-3).log()
-    tracked = torch.stack([offset[..., 0], size[..., 1], offset[..., 0].abs(), offset[..., 1]], dim=-1)
-    return torch.cat([offset, size], dim=-1), tracked
+    low, high = box[..., :2], box[..., 2:]
+    half = (low + high) / 2
+    offset = half - 0.5
+    extent = (high - low).clamp(min=1e-3)
+    return torch.cat([half, offset, extent, extent.log(), offset[..., :1].abs()], dim=-1)
+
+
+def _columns(values: torch.Tensor, columns: tuple[int, ...]) -> torch.Tensor:
+    return values.index_select(-1, torch.tensor(columns, device=values.device))
 
 
 def _lagged(values: torch.Tensor, lag: int) -> torch.Tensor:
@@ -55,23 +67,18 @@ def box_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = BOX_MOTION
     log height, of the distance |x offset| (negative: approaching the centre line, where the car
     drives) and of the y offset.
     """
-    static, tracked = box_terms(context_spatial)
+    terms = row_terms(context_spatial)
+    static, tracked = _columns(terms, _BOX_STATIC), _columns(terms, _BOX_TRACKED)
     return torch.cat([static] + [(tracked - _lagged(tracked, lag)) * (BOX_MOTION_FPS / lag) for lag in lags], dim=-1)
 
 
-def ego_terms(context_spatial: torch.Tensor) -> Terms:
-    """Per row (..., 8) -> (box centre x, box height, log height, centre x offset), each (...)."""
-    box = _boxes(context_spatial)
-    centre = (box[..., 0] + box[..., 2]) / 2
-    height = (box[..., 3] - box[..., 1]).clamp(min=1e-3)
-    return centre, height, height.log(), centre - 0.5
-
-
-def ego_lateral(now: Terms, then: Terms) -> torch.Tensor:
-    """The x change from `then` to `now` less the drift driving forward gives a fixed point, d cx = (cx - 1/2)
-    d log h, in box heights (a metric scale): the pedestrian's own sideways motion."""
-    drift = (now[3] + then[3]) / 2 * (now[2] - then[2])
-    return (now[0] - then[0] - drift) / now[1]
+def ego_lateral(now: torch.Tensor, then: torch.Tensor) -> torch.Tensor:
+    """`row_terms` rows (..., D), broadcasting -> (...): the x change from `then` to `now` less the drift driving
+    forward gives a fixed point, d cx = (cx - 1/2) d log h, in box heights (a metric scale): the pedestrian's
+    own sideways motion."""
+    change = now - then
+    drift = (now[..., _COLUMN["offset_x"]] + then[..., _COLUMN["offset_x"]]) / 2 * change[..., _COLUMN["log_height"]]
+    return (change[..., _COLUMN["centre_x"]] - drift) / now[..., _COLUMN["height"]]
 
 
 def _asinh(values: torch.Tensor) -> torch.Tensor:
@@ -107,43 +114,12 @@ def ego_motion(context_spatial: torch.Tensor, lags: tuple[int, ...] = EGO_MOTION
     steps summed from the window's first frame: net, toward the centre line, and in size. asinh:
     about linear at walking speeds, logarithmic for the jitter of tiny boxes.
     """
-    terms = ego_terms(context_spatial)
-    toward = -torch.sign(terms[3])
-    speeds = torch.stack([ego_lateral(terms, tuple(_lagged(t, lag) for t in terms)) for lag in lags], dim=-1)
+    terms = row_terms(context_spatial)
+    toward = -torch.sign(terms[..., _COLUMN["offset_x"]])
+    speeds = torch.stack([ego_lateral(terms, _lagged(terms, lag)) for lag in lags], dim=-1)
     speeds = speeds * _per_second(lags, speeds)
-    steps = ego_lateral(terms, tuple(_lagged(t, 1) for t in terms))
+    steps = ego_lateral(terms, _lagged(terms, 1))
     return _ego_columns(speeds, toward, steps.cumsum(1), steps.abs().cumsum(1))
-
-
-ROW_TERMS = ("centre_x", "centre_y", "offset_x", "offset_y", "width", "height", "log_width", "log_height",
-             "abs_offset_x", "steps", "step_sizes")
-"""Columns of `_row_table`: the per-row terms both motions difference, then the ego steps' running sums."""
-_COLUMN = {name: index for index, name in enumerate(ROW_TERMS)}
-_BOX_STATIC = [_COLUMN[name] for name in ("offset_x", "offset_y", "log_width", "log_height")]
-_BOX_TRACKED = [_COLUMN[name] for name in ("offset_x", "log_height", "abs_offset_x", "offset_y")]
-
-
-def _row_table(rows: torch.Tensor, ego: bool) -> torch.Tensor:
-    """rows (P, R, 8) -> (P, R, 9 or 11) of ROW_TERMS, with the arithmetic of `box_terms` and `ego_terms`
-    (so each column is bit-identical to theirs) and, with `ego`, the running sums of the frame steps'
-    sideways motion and of its size from the first row."""
-    box = _boxes(rows)
-    low, high = box[..., :2], box[..., 2:]
-    half = (low + high) / 2
-    offset = half - 0.5
-    extent = (high - low).clamp(min=1e-3)
-    table = torch.cat([half, offset, extent, extent.log(), offset[..., :1].abs()], dim=-1)  # (P, R, 9)
-    if not ego:
-        return table
-    steps = F.pad(_lateral(table[:, 1:], table[:, :-1], table[:, 1:]), (1, 0))  # (P, R): zero at the first row
-    return torch.cat([table, torch.stack([steps, steps.abs()], dim=-1).cumsum(1)], dim=-1)
-
-
-def _lateral(now: torch.Tensor, then: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """`ego_lateral` on `_row_table` rows (..., >= 9), broadcasting: the same operations on the same columns."""
-    change = now[..., :9] - then[..., :9]
-    drift = (now[..., _COLUMN["offset_x"]] + then[..., _COLUMN["offset_x"]]) / 2 * change[..., _COLUMN["log_height"]]
-    return (change[..., _COLUMN["centre_x"]] - drift) / scale[..., _COLUMN["height"]]
 
 
 def chain_motion(rows: torch.Tensor, first: torch.Tensor, box: bool, ego: bool) -> torch.Tensor:
@@ -151,14 +127,17 @@ def chain_motion(rows: torch.Tensor, first: torch.Tensor, box: bool, ego: bool) 
     (P, C) of them -> (P, C, box and/or ego columns): `box_motion` and `ego_motion` of each chain's window
     at its last frame, reading only the rows each lag needs (no window is rebuilt).
 
-    Every per-row term is computed once in one table, and one gather reads each chain's row at every lag
-    of both motions and at its first row (the running sums' start): bit-identical to computing the two
-    motions' terms apart, with a fifth fewer kernels for the motion in an exported step.
+    The per-row terms are computed once (`row_terms`, with the ego steps' running sums beside them) and
+    one gather reads each chain's row at every lag of both motions and at its first row, where its sums
+    start: few kernels in an exported step.
     """
     current = rows.shape[1] - 1
     batch, chains = first.shape
     lags = sorted(set(BOX_MOTION_LAGS if box else ()) | set(EGO_MOTION_LAGS if ego else ()))
-    table = _row_table(rows, ego)  # (P, L + 1, D)
+    table = row_terms(rows)  # (P, L + 1, 9)
+    if ego:  # and the frame steps' sideways motion and its size, summed from the first row
+        steps = F.pad(ego_lateral(table[:, 1:], table[:, :-1]), (1, 0))  # (P, L + 1): zero at the first row
+        table = torch.cat([table, torch.stack([steps, steps.abs()], dim=-1).cumsum(1)], dim=-1)  # (P, L + 1, 11)
     width = table.shape[-1]
     back = torch.tensor(lags + [current + 1], device=first.device)  # the last: before every row, so `first`
     earlier = torch.maximum(first.unsqueeze(-1), current - back)  # (P, C, lags + 1)
@@ -168,15 +147,14 @@ def chain_motion(rows: torch.Tensor, first: torch.Tensor, box: bool, ego: bool) 
     columns = []
     if box:
         picked = torch.tensor([lags.index(lag) for lag in BOX_MOTION_LAGS], device=first.device)
-        tracked = torch.tensor(_BOX_TRACKED, device=first.device)
-        change = now.index_select(3, tracked) - then.index_select(2, picked).index_select(3, tracked)  # (P, C, lags, 4)
-        static = torch.tensor(_BOX_STATIC, device=first.device)
-        columns.append(now[:, :, 0].index_select(2, static).expand(-1, chains, -1))
+        change = _columns(now, _BOX_TRACKED) - _columns(then.index_select(2, picked), _BOX_TRACKED)  # (P, C, lags, 4)
+        columns.append(_columns(now[:, :, 0], _BOX_STATIC).expand(-1, chains, -1))
         columns.append((change * _per_second(BOX_MOTION_LAGS, change).view(-1, 1)).flatten(-2))
     if ego:
         picked = torch.tensor([lags.index(lag) for lag in EGO_MOTION_LAGS], device=first.device)
-        speeds = _lateral(now, then.index_select(2, picked), now) * _per_second(EGO_MOTION_LAGS, rows)  # (P, C, lags)
-        sums = now[:, :, 0, 9:] - then[:, :, -1, 9:]  # (P, C, 2): steps summed from each chain's first row
+        speeds = ego_lateral(now, then.index_select(2, picked)) * _per_second(EGO_MOTION_LAGS, rows)  # (P, C, lags)
+        summed = len(ROW_TERMS)  # the running sums' columns
+        sums = now[:, :, 0, summed:] - then[:, :, -1, summed:]  # (P, C, 2): summed from each chain's first row
         toward = -torch.sign(now[:, :, 0, _COLUMN["offset_x"]])  # (P, 1)
         columns.append(_ego_columns(speeds, toward, sums[..., 0], sums[..., 1]))
     return torch.cat(columns, dim=-1)
