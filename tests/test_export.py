@@ -23,8 +23,10 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def run_dir(tiny_cache, tmp_path_factory):
-    """A graph run with box motion (its step carries a box history too) and the switching head."""
-    return train_run(tiny_cache, tmp_path_factory.mktemp("export"), box_motion=True, future_head="switching")
+    """A graph run with box and ego motion (its step carries a box history too; ONNX writes its asinh out) and
+    the switching head."""
+    return train_run(tiny_cache, tmp_path_factory.mktemp("export"), box_motion=True, ego_motion=True,
+                     future_head="switching")
 
 
 def invoke(*args):
