@@ -139,8 +139,8 @@ def chain_motion(rows: torch.Tensor, first: torch.Tensor, box: bool, ego: bool) 
         steps = F.pad(ego_lateral(table[:, 1:], table[:, :-1]), (1, 0))  # (P, L + 1): zero at the first row
         table = torch.cat([table, torch.stack([steps, steps.abs()], dim=-1).cumsum(1)], dim=-1)  # (P, L + 1, 11)
     width = table.shape[-1]
-    back = torch.tensor(lags + [current + 1], device=first.device)  # the last: before every row, so `first`
-    earlier = torch.maximum(first.unsqueeze(-1), current - back)  # (P, C, lags + 1)
+    back = torch.tensor(lags + ([current + 1] if ego else []), device=first.device)  # ego's last: `first`
+    earlier = torch.maximum(first.unsqueeze(-1), current - back)  # (P, C, len(back))
     offsets = torch.arange(batch, device=first.device).view(-1, 1, 1) * table.shape[1]  # rows of the flat table
     then = table.reshape(-1, width).index_select(0, (earlier + offsets).flatten()).view(batch, chains, len(back), width)
     now = table[:, -1:].unsqueeze(1)  # (P, 1, 1, D)
