@@ -8,7 +8,9 @@ Variants, measured interleaved in rounds so that the machine's load falls on all
 - `onnxruntime`: the same step exported to ONNX (`stipgraph export --format onnx`'s graph) in an
   onnxruntime session of one thread (`OnlinePredictor(..., onnxruntime=True)`);
 - `window`: the naive exact alternative, `GraphIntentModel.forward` on each pedestrian's last T frames
-  every frame (what an online user without recurrent state would run).
+  every frame (what an online user without recurrent state would run);
+- `onnx:NAME`, for each `--onnx FILE`: a step exported earlier (`stipgraph export --format onnx`, say
+  by another commit) of the same network and stride, fed the same frames: an A/B measured side by side.
 `latency_ms` is the `--report` variant. The network has random weights (latency does not depend on
 them) unless `--checkpoint RUN` names a trained run; its dims are JAAD geometry mode's.
 """
@@ -91,6 +93,16 @@ class Runner:
         self.history = self.online.initial_box_history(count)
         self.rows = torch.arange(count) * 7 + 3 * args.obs  # staggered tracks, all past T rows
         self.function = self.online
+        if variant.startswith("onnx:"):
+            path = args.onnx_files[variant]
+            try:
+                self.function = OnnxRuntimeStep.from_file(path, self.online.input_names, self.online.output_names,
+                                                          threads=args.threads)
+                self.function(*self._inputs())
+            except Exception as error:  # names, shapes or types of another network's step
+                print(f"stream.py: error: --onnx {path}: {str(error).strip().splitlines()[0]} (it must be a step of "
+                      "this network and --stride)", file=sys.stderr)
+                raise SystemExit(2) from None
         if variant == "onnxruntime":
             self.function = OnnxRuntimeStep(self.online, threads=args.threads)
         if variant == "torchscript":
@@ -156,13 +168,24 @@ def main() -> None:
     parser.add_argument("--report", default="onnxruntime", choices=VARIANTS,
                         help="the variant `latency_ms` shows (default: the exported step in onnxruntime, the deployment "
                              "format)")
+    parser.add_argument("--onnx", action="append", default=[], metavar="FILE",
+                        help="also time this exported step (stipgraph export --format onnx, e.g. by another commit) "
+                             "of the same network (--checkpoint the run it came from) and stride, as variant "
+                             "onnx:NAME in the same rounds (repeatable)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    args.onnx_files = {f"onnx:{Path(name).name}": Path(name) for name in args.onnx}
+    if len(args.onnx_files) != len(args.onnx):
+        parser.error("--onnx files need distinct names")
+    for path in args.onnx_files.values():
+        if not path.is_file():
+            parser.error(f"--onnx {path}: no such file")
+    variants = list(args.variants) + list(args.onnx_files)
     torch.set_num_threads(args.threads)
     model = build(args)
     load_before = os.getloadavg()
     runners = {(variant, count): Runner(variant, model, count, args)
-               for count in args.pedestrians for variant in args.variants}
+               for count in args.pedestrians for variant in variants}
     times: dict[tuple[str, int], tuple[list[float], list[float]]] = {key: ([], []) for key in runners}
     started = time.perf_counter()
     for _ in range(args.rounds):
@@ -176,7 +199,7 @@ def main() -> None:
                 cpu.append(time.thread_time() - c0)
                 wall.append(time.perf_counter() - w0)
     results = {variant: {str(count): summarise(*times[(variant, count)]) for count in args.pedestrians}
-               for variant in args.variants}
+               for variant in variants}
     config = model.config
     chains = runners[next(iter(runners))].online.chains if hasattr(runners[next(iter(runners))], "online") else None
     report = results.get(args.report) or results[args.variants[0]]

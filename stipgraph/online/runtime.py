@@ -19,24 +19,45 @@ from stipgraph.export import write_onnx
 from stipgraph.graphmodel.models.online import OnlineGraphStep
 
 
+def _onnxruntime():
+    """The onnxruntime module, or one clear error where it is not installed."""
+    if importlib.util.find_spec("onnxruntime") is None:
+        raise InputError("the onnxruntime runtime needs the onnxruntime package (pip install onnxruntime, "
+                         "or the onnx or dev extras)")
+    import onnxruntime
+
+    return onnxruntime
+
+
 class OnnxRuntimeStep:
     """`step` exported to ONNX and loaded in an onnxruntime session of `threads` threads: call it with the
     step's inputs (torch tensors, `step.input_names` order) for its outputs as torch tensors."""
 
     def __init__(self, step: OnlineGraphStep, threads: int = 1):
-        if importlib.util.find_spec("onnxruntime") is None:
-            raise InputError("the onnxruntime runtime needs the onnxruntime package (pip install onnxruntime, "
-                             "or the onnx or dev extras)")
-        import onnxruntime
-
-        self.input_names, self.output_names = step.input_names, step.output_names
+        _onnxruntime()  # before the export, which takes seconds
         with tempfile.TemporaryDirectory() as folder:
             path = Path(folder) / "step.onnx"
             write_onnx(step, tuple(step.example_inputs(2, 3).values()), path)  # any P and N run: both axes dynamic
-            options = onnxruntime.SessionOptions()
-            options.intra_op_num_threads = options.inter_op_num_threads = int(threads)
-            options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
-            self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            self._open(path, step.input_names, step.output_names, threads)
+
+    @classmethod
+    def from_file(cls, path: Path, input_names: tuple[str, ...], output_names: tuple[str, ...],
+                  threads: int = 1) -> "OnnxRuntimeStep":
+        """An exported step file (`stipgraph export --format onnx`) whose inputs are `input_names`, in that order."""
+        runner = cls.__new__(cls)
+        runner._open(Path(path), input_names, output_names, threads)
+        found = tuple(value.name for value in runner.session.get_inputs())
+        if found != tuple(input_names):
+            raise InputError(f"{path}: the step's inputs are {', '.join(found)}, not {', '.join(input_names)}")
+        return runner
+
+    def _open(self, path: Path, input_names: tuple[str, ...], output_names: tuple[str, ...], threads: int) -> None:
+        onnxruntime = _onnxruntime()
+        self.input_names, self.output_names = tuple(input_names), tuple(output_names)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = int(threads)
+        options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
+        self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
     def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         feed = {name: np.ascontiguousarray(value.detach().cpu().numpy()) for name, value in zip(self.input_names, inputs)}

@@ -16,7 +16,8 @@ Rows count a track's own frames (the rows of its cache arrays), so a track absen
 frames continues where it was. What does not depend on the chain is computed once per
 pedestrian: the embeddings, the input projections of the pedestrian and context GRUs, the object
 nodes and their first graph transform; only the last graph layer's pedestrian and context rows
-are formed. The numbers equal `GraphIntentModel.forward` on the window up to float rounding
+are formed, and that layer's weight is folded into the aggregate GRU's input projection. The
+numbers equal `GraphIntentModel.forward` on the window up to float rounding
 (tests/test_graphmodel_models_online.py checks every switch the step supports).
 """
 
@@ -52,7 +53,7 @@ def supports_online_step(model: nn.Module) -> bool:
 def _gru_cell(gru: nn.GRU, input_gates: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
     """One step of a one-layer `nn.GRU` from its input projection `input_gates` (..., 3H), broadcast
     against `hidden` (..., H): PyTorch's GRU equations, r and z gates first, then n."""
-    hidden_gates = F.linear(hidden, gru.weight_hh_l0, gru.bias_hh_l0)  # (..., 3H)
+    hidden_gates = _rows_linear(hidden, gru.weight_hh_l0, gru.bias_hh_l0)  # (..., 3H)
     size = hidden.shape[-1]
     reset_update = torch.sigmoid(hidden_gates[..., : 2 * size] + input_gates[..., : 2 * size])  # r, z
     new = torch.addcmul(input_gates[..., 2 * size :], reset_update[..., :size], hidden_gates[..., 2 * size :]).tanh_()
@@ -79,7 +80,24 @@ def _unroll(gru: nn.GRU, start: torch.Tensor, steps: int) -> torch.Tensor:
 
 
 def _input_gates(gru: nn.GRU, values: torch.Tensor) -> torch.Tensor:
-    return F.linear(values, gru.weight_ih_l0, gru.bias_ih_l0)
+    return _rows_linear(values, gru.weight_ih_l0, gru.bias_ih_l0)
+
+
+def _rows_linear(values: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """F.linear of (P, D) or (P, S, D) rows, S fixed (chains, future steps), as one 2-D product: exported to
+    ONNX, a 2-D linear is one Gemm with its bias, a 3-D one a MatMul and an Add over every row."""
+    if values.dim() != 3:
+        return F.linear(values, weight, bias)
+    flat = F.linear(values.reshape(-1, values.shape[-1]), weight, bias)  # (P * S, out)
+    return flat.view(-1, values.shape[1], flat.shape[-1])
+
+
+def _folded(input_weight: torch.Tensor, graph_weight: torch.Tensor) -> torch.Tensor:
+    """The aggregate GRU's input weight (3H, width) with the last graph weight W folded into its pedestrian and
+    context columns: (x W) U^T = x (U W^T)^T, one product of the rows instead of two."""
+    size = graph_weight.shape[0]
+    rows = input_weight[:, : 2 * size].reshape(-1, 2, size) @ graph_weight.t()  # (3H, 2, H)
+    return torch.cat([rows.reshape(input_weight.shape[0], 2 * size), input_weight[:, 2 * size :]], dim=1)
 
 
 def _object_terms(weights: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
@@ -123,10 +141,11 @@ def _layer(adjacency: torch.Tensor, rows: torch.Tensor, objects: torch.Tensor, w
 
 def _star_layers(rows: torch.Tensor, objects: torch.Tensor, context_weight: torch.Tensor,
                  object_weights: torch.Tensor, mask: torch.Tensor, weights: list[torch.Tensor], norm: str,
-                 keep_objects: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+                 keep_objects: bool) -> tuple[list[torch.Tensor], torch.Tensor | None]:
     """The star graph's layers A X W in closed form, no (M, M) adjacency built: rows (P, C, 2, H) (pedestrian,
     context), objects (P, 1, N, H) shared by every chain, edge weights to the context node (P, C) and to the
-    objects (P, C, N) (zero for padding), mask (P, 1, N) float -> the last layer's rows (P, C, 2, H) and, with
+    objects (P, C, N) (zero for padding), mask (P, 1, N) float -> the last layer's pedestrian and context rows
+    (P, C, H) each, its weight not yet applied (the caller folds it into the next product), and, with
     `keep_objects`, its object rows (P, C, N, H).
 
     In `build_adjacency`'s star the pedestrian row is [1, w_c, w_j], the context row [w_c, 1], a real
@@ -156,11 +175,11 @@ def _star_layers(rows: torch.Tensor, objects: torch.Tensor, context_weight: torc
             transformed = raw @ weight if scale is None else scale.unsqueeze(-1) * (raw @ weight)
             raw = torch.addcmul(transformed, object_w, (pedestrian @ weight).unsqueeze(2))  # (P, C, N, H)
             scale = object_scale.expand_as(object_weights)
-        pedestrian, context = mixed_pedestrian @ weight, mixed_context @ weight
-        if not last:
-            pedestrian, context, raw = F.relu(pedestrian), F.relu(context), raw.relu_()
-    rows = torch.stack([pedestrian, context], dim=2)
-    return rows, (scale.unsqueeze(-1) * raw if keep_objects else None)
+        if last:
+            return [mixed_pedestrian, mixed_context], (scale.unsqueeze(-1) * raw if keep_objects else None)
+        pedestrian, context = F.relu(mixed_pedestrian @ weight), F.relu(mixed_context @ weight)
+        raw = raw.relu_()
+    return [pedestrian, context], (scale.unsqueeze(-1) * raw if keep_objects else None)
 
 
 class OnlineGraphStep(nn.Module):
@@ -317,8 +336,8 @@ class OnlineGraphStep(nn.Module):
                                            hidden["context_gru"])
             context_state = new["context_gru"]  # (P, C, H)
 
-        parts = self._graph(pedestrian_state, context_state, object_state, mask, mask_f, std_spatial,
-                            named.get("spatial"), context_spatial)
+        parts, pending = self._graph(pedestrian_state, context_state, object_state, mask, mask_f, std_spatial,
+                                     named.get("spatial"), context_spatial)
         if config.context_gru:
             refined_objects = parts.pop()  # (P, C, H)
             new["extra_context_gru"] = _gru_cell(model.extra_context_gru,
@@ -328,7 +347,10 @@ class OnlineGraphStep(nn.Module):
         if config.pedestrian_skip:
             parts.append(pedestrian_state.expand(-1, self.chains, -1))
         refined = torch.cat(parts, dim=-1)  # (P, C, width)
-        aggregated = _gru_cell(model.aggregate_gru, _input_gates(model.aggregate_gru, refined), hidden["aggregate_gru"])
+        aggregate = model.aggregate_gru
+        input_weight = aggregate.weight_ih_l0 if pending is None else _folded(aggregate.weight_ih_l0, pending)
+        aggregated = _gru_cell(aggregate, _rows_linear(refined, input_weight, aggregate.bias_ih_l0),
+                               hidden["aggregate_gru"])
         new["aggregate_gru"] = aggregated
         next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
 
@@ -338,10 +360,11 @@ class OnlineGraphStep(nn.Module):
             future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
         else:
             future = _unroll(model.prediction_gru, last, config.horizon_frames)  # (P, K, H)
+        head = (model.future_head.weight, model.future_head.bias)
         if config.future_head == "switching":
-            future_logits = switching_logits(model.observed_head(last), model.future_head(future))
+            future_logits = switching_logits(model.observed_head(last), _rows_linear(future, *head))
         else:
-            future_logits = model.future_head(future).squeeze(-1)  # (P, K)
+            future_logits = _rows_linear(future, *head).squeeze(-1)  # (P, K)
         outputs = (future_logits, complete, next_state)
         if history is not None:
             outputs += (torch.cat([history[:, 1:], context_spatial.unsqueeze(1)], dim=1),)
@@ -350,9 +373,10 @@ class OnlineGraphStep(nn.Module):
     def _graph(self, pedestrian_state: torch.Tensor, context_state: torch.Tensor | None,
                object_state: torch.Tensor | None, mask: torch.Tensor | None, mask_f: torch.Tensor | None,
                std_spatial: torch.Tensor | None, spatial: torch.Tensor | None,
-               context_spatial: torch.Tensor | None) -> list[torch.Tensor]:
+               context_spatial: torch.Tensor | None) -> tuple[list[torch.Tensor], torch.Tensor | None]:
         """Graph convolution over (P, C) star graphs -> the refined pedestrian, context and (with the extra
-        context GRU) pooled object rows (P, C, H) each, as `GraphIntentModel.forward` reads them out."""
+        context GRU) pooled object rows (P, C, H) each, as `GraphIntentModel.forward` reads them out, and the
+        last graph weight where the star graph's pedestrian and context rows still need it (else None)."""
         model, config = self.model, self.config
         chains = self.chains
         rows = [pedestrian_state.unsqueeze(2)]
@@ -369,8 +393,8 @@ class OnlineGraphStep(nn.Module):
                                             * values.unsqueeze(1)).sum(-1))  # (P, C, N)
             object_weights = object_weights * mask.unsqueeze(1).to(object_weights.dtype)
             context_key = F.linear(model._standardise("context_spatial", context_spatial), weight[:, hidden:], bias)
-            context_weight = torch.sigmoid((F.relu(keys + context_key.unsqueeze(1))
-                                            * F.relu(model.edge_context(context_state))).sum(-1))  # (P, C)
+            context_values = F.relu(_rows_linear(context_state, model.edge_context.weight, model.edge_context.bias))
+            context_weight = torch.sigmoid((F.relu(keys + context_key.unsqueeze(1)) * context_values).sum(-1))  # (P, C)
             if config.graph_type == "star":
                 star = (context_weight, object_weights)
             else:
@@ -386,8 +410,9 @@ class OnlineGraphStep(nn.Module):
         rows = torch.cat(rows, dim=2)  # (P, C, R, H)
         objects = object_state.unsqueeze(1) if object_state is not None else None  # (P, 1, N, H): no chain axis yet
         if star is not None:
-            rows, objects = _star_layers(rows, objects, *star, mask_f.squeeze(-1).unsqueeze(1), weights,
-                                         config.adjacency_norm, keep_objects)
+            parts, objects = _star_layers(rows, objects, *star, mask_f.squeeze(-1).unsqueeze(1), weights,
+                                          config.adjacency_norm, keep_objects)
+            pending = weights[-1] if weights else None
         else:
             for layer, weight in enumerate(weights):
                 last = layer == len(weights) - 1
@@ -399,8 +424,8 @@ class OnlineGraphStep(nn.Module):
                 if not last:
                     rows = F.relu(rows)
                     objects = None if objects is None else objects.relu_()  # a fresh tensor after every layer
-        parts = list(rows.expand(-1, chains, -1, -1).unbind(2))
+            parts, pending = list(rows.expand(-1, chains, -1, -1).unbind(2)), None
         if keep_objects:
             pooled, _ = masked_pool(objects.expand(-1, chains, -1, -1), mask_f.unsqueeze(1))  # (P, C, H)
             parts.append(pooled)
-        return parts
+        return parts, pending
