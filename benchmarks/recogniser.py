@@ -1,0 +1,122 @@
+"""How well can crossing now be recognised from a window's box motion? Out-of-fold AUC of several learners -> JSON.
+
+The target is the crossing state at each window's last observed frame (paper protocol), the
+recogniser of `boosted_switching`; the features are that model's window summaries (box motion over
+several lags, the ego-compensated lateral motion, the scene context). Each learner is fitted on
+four of the five folds `stipgraph cv` uses (grouped by video, the same fold seed) and scored on the
+fifth. `--cv CV.json` adds, for comparison, a cross-validated model's probability of crossing at the
+first future frame on the same windows (its own out-of-fold predictions, a proxy for its
+recogniser). A diagnostic for issue 12: it separates what the features carry from what a learner
+makes of them.
+
+    .venv/bin/python benchmarks/recogniser.py --cache out/results/jaad_geometry.h5 \
+        --cv out/results/cv/paper_h30_graph.json --cv out/results/cv/paper_h30_boosted_switching.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from sklearn.linear_model import LogisticRegression
+from sklearn.metrics import roc_auc_score
+from sklearn.neural_network import MLPClassifier
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from stipgraph.cache.reader import open_cache  # noqa: E402
+from stipgraph.graphmodel import cv, options, train  # noqa: E402
+from stipgraph.graphmodel.models import classical  # noqa: E402
+
+LEARNERS = {
+    "boosted": lambda seed: classical.make_estimator("boosted", seed),
+    "logistic": lambda seed: make_pipeline(StandardScaler(), LogisticRegression(C=0.3, max_iter=3000)),
+    "mlp_alpha_0.01": lambda seed: make_pipeline(StandardScaler(), MLPClassifier((64, 32), alpha=0.01, max_iter=400,
+                                                                                 random_state=seed)),
+    "mlp_alpha_1": lambda seed: make_pipeline(StandardScaler(), MLPClassifier((32,), alpha=1.0, max_iter=400,
+                                                                              random_state=seed)),
+    "mlp_alpha_3": lambda seed: make_pipeline(StandardScaler(), MLPClassifier((32,), alpha=3.0, max_iter=400,
+                                                                              random_state=seed)),
+}
+"""Learner name -> an unfitted estimator (`boosted`: the gradient boosting of the classical models)."""
+
+
+def feature_sets(samples) -> dict[str, np.ndarray]:
+    """The window summaries, alone and together: (W, F) each."""
+    boxes = classical.window_boxes(samples)
+    motion, ego = classical.motion_features(boxes), classical.ego_lateral_features(boxes)
+    context = classical.context_features(samples)
+    sets = {"motion": motion, "motion+ego": np.c_[motion, ego], "motion+ego+context": np.c_[motion, ego, context]}
+    return {name: np.nan_to_num(values) for name, values in sets.items()}
+
+
+def out_of_fold(make, features: np.ndarray, target: np.ndarray, known: np.ndarray, videos: np.ndarray,
+                folds: list[list[str]], seed: int) -> np.ndarray:
+    """(W,) probabilities, each window's from the learner fitted on the other folds' known windows."""
+    predicted = np.full(len(features), np.nan)
+    for held in folds:
+        test = np.isin(videos, held)
+        fit = ~test & known
+        predicted[test] = make(seed).fit(features[fit], target[fit]).predict_proba(features[test])[:, 1]
+    return predicted
+
+
+def cv_proxy(path: Path, keys: list[tuple[str, int]], target: np.ndarray, known: np.ndarray) -> float:
+    """AUC of a cross-validation's out-of-fold probability at the first future frame against crossing now."""
+    pooled = np.load(json.loads(path.read_text())["pooled_file"])
+    row = {(str(track), int(start)): i for i, (track, start) in enumerate(zip(pooled["window_track"],
+                                                                             pooled["window_start"]))}
+    if any(key not in row for key in keys):
+        raise SystemExit(f"{path}: its windows are not this cache's paper-protocol windows")
+    first = pooled["prob"][0][[row[key] for key in keys], 0]
+    return round(float(roc_auc_score(target[known], first[known])), 4)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", type=Path, required=True, help="a feature cache (stipgraph features)")
+    parser.add_argument("--obs", type=int, default=30)
+    parser.add_argument("--horizon", type=int, default=30)
+    parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--fold-seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
+    parser.add_argument("--cv", type=Path, action="append", default=[], help="a cv JSON of the same windows")
+    args = parser.parse_args()
+    started = time.perf_counter()
+    config = options.train_config(model="boosted_switching", protocol="paper", obs_frames=args.obs,
+                                  horizon_frames=args.horizon, cache=args.cache, out=Path("unused"))
+    spec, config = train.resolve(dataclasses.replace(config, train_splits=cv.LABELLED_SPLITS, videos=None))
+    with open_cache(config.cache) as cache:
+        samples = spec.task.sample_set(cache, cv.LABELLED_SPLITS, config)
+        videos = np.array([window.video for window in samples.windows])
+        labels = np.array([int(window.label) for window in samples.windows])
+        folds = cv.assign_folds(videos, labels, args.folds, args.fold_seed)
+        target, known = classical.crossing_now(samples)
+        sets = feature_sets(samples)
+        keys = [(str(window.track), int(window.start)) for window in samples.windows]
+    auc = {}
+    with threadpool_limits(1):
+        for set_name, features in sets.items():
+            auc[set_name] = {}
+            for name in args.learners:
+                predicted = out_of_fold(LEARNERS[name], features, target, known, videos, folds, args.seed)
+                auc[set_name][name] = round(float(roc_auc_score(target[known], predicted[known])), 4)
+                print(f"{set_name} {name}: {auc[set_name][name]}", file=sys.stderr, flush=True)
+    print(json.dumps({
+        "windows": len(samples.windows), "known": int(known.sum()), "crossing_now": int(target[known].sum()),
+        "folds": args.folds, "auc": auc,
+        "cv_first_future_frame_auc": {str(path): cv_proxy(path, keys, target, known) for path in args.cv},
+        "seconds": round(time.perf_counter() - started, 1)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
