@@ -6,7 +6,8 @@ several lags, the ego-compensated lateral motion, the scene context). Each learn
 four of the five folds `stipgraph cv` uses (grouped by video, the same fold seed) and scored on the
 fifth. `--cv CV.json` adds, for comparison, a cross-validated model's probability of crossing at the
 first future frame on the same windows (its own out-of-fold predictions, a proxy for its
-recogniser). A diagnostic for issue 12: it separates what the features carry from what a learner
+recogniser). Every AUC has a 95% interval of a bootstrap over videos and, with `--cv`, the paired
+interval of its difference from the first `--cv` model's, on the same draws. A diagnostic for issue 12: it separates what the features carry from what a learner
 makes of them.
 
     .venv/bin/python benchmarks/recogniser.py --cache out/results/jaad_geometry.h5 \
@@ -21,6 +22,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sklearn.linear_model import LogisticRegression
@@ -33,7 +35,7 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stipgraph.cache.reader import open_cache  # noqa: E402
-from stipgraph.graphmodel import cv, options, train  # noqa: E402
+from stipgraph.graphmodel import bootstrap, cv, options, train  # noqa: E402
 from stipgraph.graphmodel.models import classical  # noqa: E402
 
 LEARNERS = {
@@ -69,15 +71,29 @@ def out_of_fold(make, features: np.ndarray, target: np.ndarray, known: np.ndarra
     return predicted
 
 
-def cv_proxy(path: Path, keys: list[tuple[str, int]], target: np.ndarray, known: np.ndarray) -> float:
-    """AUC of a cross-validation's out-of-fold probability at the first future frame against crossing now."""
+def cv_first_frame(path: Path, keys: list[tuple[str, int]]) -> np.ndarray:
+    """A cross-validation's out-of-fold probability (W,) at the first future frame, in this cache's window order."""
     pooled = np.load(json.loads(path.read_text())["pooled_file"])
     row = {(str(track), int(start)): i for i, (track, start) in enumerate(zip(pooled["window_track"],
                                                                              pooled["window_start"]))}
     if any(key not in row for key in keys):
         raise SystemExit(f"{path}: its windows are not this cache's paper-protocol windows")
-    first = pooled["prob"][0][[row[key] for key in keys], 0]
-    return round(float(roc_auc_score(target[known], first[known])), 4)
+    return pooled["prob"][0][[row[key] for key in keys], 0]
+
+
+def scored(target: np.ndarray, predicted: np.ndarray, videos: np.ndarray, draws: int,
+           reference: list[float | None] | None) -> tuple[dict[str, Any], list[float | None]]:
+    """AUC with its video-bootstrap 95% interval and, given a reference's replicates on the same draws, the
+    paired interval of the difference; and this AUC's replicates."""
+    replicates = bootstrap.metric_replicates(target, predicted, videos, draws=draws, subsets=False)["auc"]
+    result = {"auc": round(float(roc_auc_score(target, predicted)), 4),
+              "ci95": [round(v, 4) for v in bootstrap.interval(replicates)["ci95"]]}
+    if reference is not None:
+        difference = bootstrap.interval([a - b if a is not None and b is not None else None
+                                         for a, b in zip(replicates, reference)])
+        result["minus_first_cv"] = {"mean": round(difference["mean"], 4),
+                                    "ci95": [round(v, 4) for v in difference["ci95"]]}
+    return result, replicates
 
 
 def main() -> None:
@@ -89,7 +105,9 @@ def main() -> None:
     parser.add_argument("--fold-seed", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
-    parser.add_argument("--cv", type=Path, action="append", default=[], help="a cv JSON of the same windows")
+    parser.add_argument("--cv", type=Path, action="append", default=[],
+                        help="a cv JSON of the same windows (repeatable; every AUC is also paired against the first)")
+    parser.add_argument("--bootstrap", type=int, default=1000, help="draws of the video bootstrap")
     args = parser.parse_args()
     started = time.perf_counter()
     config = options.train_config(model="boosted_switching", protocol="paper", obs_frames=args.obs,
@@ -103,18 +121,23 @@ def main() -> None:
         target, known = classical.crossing_now(samples)
         sets = feature_sets(samples)
         keys = [(str(window.track), int(window.start)) for window in samples.windows]
-    auc = {}
+    proxies, reference = {}, None
+    for path in args.cv:
+        proxies[str(path)], replicates = scored(target[known], cv_first_frame(path, keys)[known], videos[known],
+                                                args.bootstrap, reference)
+        reference = replicates if reference is None else reference
+    auc: dict[str, dict[str, Any]] = {}
     with threadpool_limits(1):
         for set_name, features in sets.items():
             auc[set_name] = {}
             for name in args.learners:
                 predicted = out_of_fold(LEARNERS[name], features, target, known, videos, folds, args.seed)
-                auc[set_name][name] = round(float(roc_auc_score(target[known], predicted[known])), 4)
+                auc[set_name][name], _ = scored(target[known], predicted[known], videos[known], args.bootstrap,
+                                                reference)
                 print(f"{set_name} {name}: {auc[set_name][name]}", file=sys.stderr, flush=True)
     print(json.dumps({
         "windows": len(samples.windows), "known": int(known.sum()), "crossing_now": int(target[known].sum()),
-        "folds": args.folds, "auc": auc,
-        "cv_first_future_frame_auc": {str(path): cv_proxy(path, keys, target, known) for path in args.cv},
+        "folds": args.folds, "bootstrap": args.bootstrap, "auc": auc, "cv_first_future_frame": proxies,
         "seconds": round(time.perf_counter() - started, 1)}, indent=1))
 
 

@@ -11,14 +11,26 @@ from pathlib import Path
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "recogniser.py"
 
 
-def test_recogniser_diagnostic_scores_every_learner_on_every_feature_set(tiny_cache):
-    args = [sys.executable, str(SCRIPT), "--cache", str(tiny_cache), "--folds", "2", "--obs", "10", "--horizon", "6",
-            "--learners", "logistic", "mlp_alpha_1"]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=300, check=False,
-                          env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+def test_recogniser_diagnostic_scores_every_learner_on_every_feature_set(tiny_cache, tmp_path):
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    window = ["--folds", "2", "--obs", "10", "--horizon", "6"]
+    subprocess.run([sys.executable, "-m", "stipgraph", "cv", "--cache", str(tiny_cache), "--model", "boosted",
+                    "--protocol", "paper", *window, "--json", str(tmp_path / "boosted.json"), "--no-progress"],
+                   capture_output=True, text=True, timeout=300, check=True, env=env)
+    (tmp_path / "again.json").write_text((tmp_path / "boosted.json").read_text())  # the same predictions twice
+    args = [sys.executable, str(SCRIPT), "--cache", str(tiny_cache), *window, "--learners", "logistic", "mlp_alpha_1",
+            "--bootstrap", "200", "--cv", str(tmp_path / "boosted.json"), "--cv", str(tmp_path / "again.json")]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=300, check=False, env=env)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
+    again = result["cv_first_future_frame"][str(tmp_path / "again.json")]
+    assert again["minus_first_cv"] == {"mean": 0.0, "ci95": [0.0, 0.0]}  # paired on the same draws
+    assert again["auc"] == result["cv_first_future_frame"][str(tmp_path / "boosted.json")]["auc"]
     assert set(result["auc"]) == {"motion", "motion+ego", "motion+ego+context"}
     assert all(set(scores) == {"logistic", "mlp_alpha_1"} for scores in result["auc"].values())
-    assert all(0.0 <= score <= 1.0 for scores in result["auc"].values() for score in scores.values())
+    for scores in result["auc"].values():
+        for score in scores.values():
+            low, high = score["ci95"]
+            assert 0.0 <= low <= score["auc"] <= high <= 1.0
+            assert set(score["minus_first_cv"]) == {"mean", "ci95"}
     assert 0 < result["crossing_now"] < result["known"] <= result["windows"]
