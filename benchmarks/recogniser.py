@@ -35,18 +35,21 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stipgraph.cache.reader import open_cache  # noqa: E402
-from stipgraph.graphmodel import bootstrap, cv, options, train  # noqa: E402
+from stipgraph.graphmodel import bootstrap, compare, cv, options, train  # noqa: E402
 from stipgraph.graphmodel.models import classical  # noqa: E402
+
+
+def _mlp(hidden: tuple[int, ...], alpha: float):
+    return lambda seed: make_pipeline(StandardScaler(), MLPClassifier(hidden, alpha=alpha, max_iter=400,
+                                                                      random_state=seed))
+
 
 LEARNERS = {
     "boosted": lambda seed: classical.make_estimator("boosted", seed),
     "logistic": lambda seed: make_pipeline(StandardScaler(), LogisticRegression(C=0.3, max_iter=3000)),
-    "mlp_alpha_0.01": lambda seed: make_pipeline(StandardScaler(), MLPClassifier((64, 32), alpha=0.01, max_iter=400,
-                                                                                 random_state=seed)),
-    "mlp_alpha_1": lambda seed: make_pipeline(StandardScaler(), MLPClassifier((32,), alpha=1.0, max_iter=400,
-                                                                              random_state=seed)),
-    "mlp_alpha_3": lambda seed: make_pipeline(StandardScaler(), MLPClassifier((32,), alpha=3.0, max_iter=400,
-                                                                              random_state=seed)),
+    "mlp_alpha_0.01": _mlp((64, 32), 0.01),
+    "mlp_alpha_1": _mlp((32,), 1.0),
+    "mlp_alpha_3": _mlp((32,), 3.0),
 }
 """Learner name -> an unfitted estimator (`boosted`: the gradient boosting of the classical models)."""
 
@@ -71,14 +74,13 @@ def out_of_fold(make, features: np.ndarray, target: np.ndarray, known: np.ndarra
     return predicted
 
 
-def cv_first_frame(path: Path, keys: list[tuple[str, int]]) -> np.ndarray:
-    """A cross-validation's out-of-fold probability (W,) at the first future frame, in this cache's window order."""
-    pooled = np.load(json.loads(path.read_text())["pooled_file"])
-    row = {(str(track), int(start)): i for i, (track, start) in enumerate(zip(pooled["window_track"],
-                                                                             pooled["window_start"]))}
+def cv_first_frame(path: Path, keys: list[tuple[str, str, int]]) -> np.ndarray:
+    """A cross-validation's out-of-fold probability (W,) at the first future frame, in the order of `keys`."""
+    pooled = compare.load_pooled(path)
+    row = {key: index for index, key in enumerate(pooled.keys)}
     if any(key not in row for key in keys):
         raise SystemExit(f"{path}: its windows are not this cache's paper-protocol windows")
-    return pooled["prob"][0][[row[key] for key in keys], 0]
+    return pooled.prob[0][[row[key] for key in keys], 0]
 
 
 def scored(target: np.ndarray, predicted: np.ndarray, videos: np.ndarray, draws: int,
@@ -89,8 +91,7 @@ def scored(target: np.ndarray, predicted: np.ndarray, videos: np.ndarray, draws:
     result = {"auc": round(float(roc_auc_score(target, predicted)), 4),
               "ci95": [round(v, 4) for v in bootstrap.interval(replicates)["ci95"]]}
     if reference is not None:
-        difference = bootstrap.interval([a - b if a is not None and b is not None else None
-                                         for a, b in zip(replicates, reference)])
+        difference = bootstrap.interval(bootstrap.differences({"auc": replicates}, {"auc": reference})["auc"])
         result["minus_first_cv"] = {"mean": round(difference["mean"], 4),
                                     "ci95": [round(v, 4) for v in difference["ci95"]]}
     return result, replicates
@@ -120,7 +121,7 @@ def main() -> None:
         folds = cv.assign_folds(videos, labels, args.folds, args.fold_seed)
         target, known = classical.crossing_now(samples)
         sets = feature_sets(samples)
-        keys = [(str(window.track), int(window.start)) for window in samples.windows]
+        keys = [window.key for window in samples.windows]
     proxies, reference = {}, None
     for path in args.cv:
         proxies[str(path)], replicates = scored(target[known], cv_first_frame(path, keys)[known], videos[known],
