@@ -23,10 +23,10 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def run_dir(tiny_cache, tmp_path_factory):
-    """A graph run with box and ego motion (its step carries a box history too; ONNX writes its asinh out) and
-    the switching head."""
+    """A graph run with box and ego motion (its step carries a box history too; ONNX writes its asinh out), the
+    switching head and its wide path (the read-out window's summary)."""
     return train_run(tiny_cache, tmp_path_factory.mktemp("export"), box_motion=True, ego_motion=True,
-                     future_head="switching")
+                     future_head="switching", wide=True)
 
 
 def invoke(*args):

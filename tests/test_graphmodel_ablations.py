@@ -428,3 +428,22 @@ def test_neighbour_dropout_hides_the_whole_neighbourhood_in_training_only():
     assert not torch.allclose(outputs(model, data)["future_logits"], outputs(model, other)["future_logits"])
     with pytest.raises(ValueError, match="neighbour_dropout"):
         config(neighbour_dropout=1.0)
+
+
+def test_wide_path_shifts_the_switching_logits_by_its_output():
+    plain, wide = model_of(future_head="switching"), model_of(future_head="switching", wide=True)
+    data = inputs()
+    base, start = outputs(plain, data), outputs(wide, data)
+    torch.testing.assert_close(start["future_logits"], base["future_logits"])  # its output layer starts at zero
+    with torch.no_grad():
+        wide.wide[2].bias.copy_(torch.tensor([0.7, -0.4, 0.2]))
+    shifted = outputs(wide, data)
+    torch.testing.assert_close(shifted["now_logits"], base["now_logits"] + 0.7)
+    torch.testing.assert_close(shifted["hazard_logits"], base["hazard_logits"] + torch.tensor([-0.4, 0.2]))
+    with torch.no_grad():  # through its hidden layer, the window's box motion moves it
+        wide.wide[2].weight.normal_()
+    moved = dict(data, context_spatial=data["context_spatial"] + torch.linspace(0.0, 0.05, 5).view(1, -1, 1))
+    assert not torch.allclose(outputs(wide, moved)["now_logits"] - outputs(plain, moved)["now_logits"],
+                              outputs(wide, data)["now_logits"] - base["now_logits"])
+    with pytest.raises(ValueError, match="wide"):
+        config(wide=True)  # the paper's head has no now logit to shift

@@ -67,6 +67,8 @@ VARIANTS = [
     {"model": "concat"},
     {"model": "concat", "ego_motion": True},
     {"model": "concat", "box_motion": True, "future_head": "switching"},
+    {"future_head": "switching", "wide": True},
+    {"ego_motion": True, "box_motion": True, "pedestrian_skip": True, "future_head": "switching", "wide": True},
 ]
 
 
@@ -79,9 +81,19 @@ def test_step_equals_forward_on_each_window(switches, stride):
         for name in ("pedestrian", "context", "objects", "spatial", "context_spatial"):
             getattr(model, f"{name}_mean").uniform_(-0.5, 0.5)
             getattr(model, f"{name}_std").uniform_(0.5, 2.0)
+        if model.wide is not None:  # a wide path that shifts: its output layer starts at zero
+            model.summary_mean.uniform_(-0.5, 0.5)
+            model.summary_std.uniform_(0.5, 2.0)
+            model.wide[2].weight.normal_(0.0, 0.1)
+            model.wide[2].bias.normal_(0.0, 0.1)
     classes = switches.get("n_object_classes")
     inputs = random_model_inputs(batch=len(STARTS), frames=ROWS, seed=1, present_objects=1,
                                  object_classes=classes if classes else 0)
+    if model.wide is not None:  # boxes a camera sees (its summary divides by box heights): a random walk
+        walk = torch.randn(len(STARTS), ROWS, 2, generator=torch.Generator().manual_seed(2)).cumsum(1) * 0.01
+        low = torch.tensor([0.4, 0.3]) + walk
+        size = torch.tensor([0.05, 0.15]) * (1.0 + torch.arange(ROWS).view(1, -1, 1) * 0.02)
+        inputs["context_spatial"][..., :4] = torch.tensor([0.0, 0.0, 1.0, 1.0]) - torch.cat([low, low + size], -1)
     step = OnlineGraphStep(model, OBS, stride=stride)
     found = stream(step, inputs)
     worst = 0.0

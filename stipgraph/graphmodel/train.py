@@ -43,6 +43,7 @@ from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, run_calibration
 from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.models import classical
 from stipgraph.graphmodel.models.config import architecture_config
+from stipgraph.graphmodel.models.summary import SUMMARY_DIM, window_summary
 from stipgraph.graphmodel.options import read_cv
 from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE
 from stipgraph.graphmodel.runlog import (
@@ -55,6 +56,7 @@ from stipgraph.graphmodel.runlog import (
     write_metrics,
 )
 from stipgraph.graphmodel.runlog import format_value as _fmt
+from stipgraph.graphmodel.tasks.statistics import RunningStats
 from stipgraph.io import sha256_file, write_json_atomic
 
 PLATEAU_FACTOR = 0.5
@@ -188,6 +190,29 @@ def _fit_classical(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
             "val_windows": 0 if data.val is None else len(data.val), "seconds": seconds}
 
 
+def _summary_stats(train_set: Any, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the train windows' box-motion summaries (the graph model's wide path), read from each
+    window's `context_spatial` rows alone (a whole batch would also gather every object row)."""
+    stats = RunningStats(SUMMARY_DIM)
+    for start in range(0, len(train_set), batch_size):
+        rows = [train_set.track(window).context_spatial[window.start : window.stop]
+                for window in train_set.windows[start : start + batch_size]]
+        stats.add(window_summary(torch.from_numpy(np.stack(rows)).float()).numpy())
+    return stats.result()
+
+
+def _parameter_groups(model: torch.nn.Module, lr: float) -> list[dict[str, Any]]:
+    """The optimiser's parameter groups: the rest, then the wide path (if any) with its own weight decay and
+    learning rate."""
+    wide = getattr(model, "wide", None)
+    if wide is None:
+        return [{"params": list(model.parameters())}]
+    own = {id(parameter) for parameter in wide.parameters()}
+    return [{"params": [parameter for parameter in model.parameters() if id(parameter) not in own]},
+            {"params": list(wide.parameters()), "weight_decay": model.config.wide_weight_decay,
+             "lr": lr * model.config.wide_lr_scale}]
+
+
 def _make_scheduler(optimiser, cfg: TrainConfig):
     if cfg.lr_schedule == "cosine":
         return torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=cfg.epochs, eta_min=float(cfg.min_lr))
@@ -306,8 +331,10 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
     model_cfg = _model_config(spec, cfg, data.facts)
     model = rundir.build_network(spec, model_cfg).to(cfg.device)
     model.set_feature_stats(train_set.feature_stats())
+    if getattr(model, "wide", None) is not None:
+        model.set_summary_stats(*_summary_stats(train_set, cfg.batch_size))
     loss_fn = task.loss(cfg, train_set)
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimiser = torch.optim.Adam(_parameter_groups(model, cfg.lr), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = _make_scheduler(optimiser, cfg)
     rng = np.random.default_rng(cfg.seed)
     columns = metric_columns(task.val_columns)

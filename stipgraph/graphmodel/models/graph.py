@@ -30,6 +30,7 @@ from stipgraph.graphmodel.models.layers import (
     switching_logits,
 )
 from stipgraph.graphmodel.models.motion import BOX_MOTION_DIM, EGO_MOTION_DIM, box_motion, ego_motion
+from stipgraph.graphmodel.models.summary import SUMMARY_DIM, window_summary
 
 OUTPUT_KEYS = ("future_logits", "observed_logits", "aux_logits", "edge_weights")
 """What the graph model returns; `edge_weights` (B, T, N+1) only when it has a graph with objects."""
@@ -96,6 +97,25 @@ class GraphIntentModel(StandardisedModel):
             self.embed_union = nn.Sequential(nn.Linear(2 * hidden + UNION_EXTRA, hidden), nn.ReLU())
         if config.context_gru:
             self.extra_context_gru = nn.GRU(hidden, hidden, batch_first=True)
+        self.wide = None
+        if config.wide:  # starts as no shift: its output layer is zero
+            self.wide = nn.Sequential(nn.Linear(SUMMARY_DIM, config.wide_hidden), nn.ReLU(),
+                                      nn.Linear(config.wide_hidden, 3))
+            nn.init.zeros_(self.wide[2].weight)
+            nn.init.zeros_(self.wide[2].bias)
+            self.register_buffer("summary_mean", torch.zeros(SUMMARY_DIM))
+            self.register_buffer("summary_std", torch.ones(SUMMARY_DIM))
+
+    @torch.no_grad()
+    def set_summary_stats(self, mean, std) -> None:
+        """Store the train windows' mean/std of `window_summary` (the wide path's standardisation); std < 1e-6 -> 1."""
+        std = torch.as_tensor(std, dtype=torch.float32)
+        self.summary_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.summary_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+
+    def wide_shift(self, summary: torch.Tensor) -> torch.Tensor:
+        """The wide path: `window_summary` rows (B, SUMMARY_DIM) -> shifts (B, 3) of the now, start and stop logits."""
+        return self.wide((summary - self.summary_mean) / self.summary_std)
 
     def _noisy(self, values: torch.Tensor) -> torch.Tensor:
         """Standardised inputs plus N(0, input_noise^2) while training (a regulariser); unchanged in eval."""
@@ -230,6 +250,9 @@ class GraphIntentModel(StandardisedModel):
             if config.future_head == "switching":
                 now = self.observed_head(aggregated[:, -1])  # (B, 1): crossing at the last observed frame
                 hazards = self.future_head(self.dropout(future))  # (B, K, 2)
+                if self.wide is not None:
+                    shift = self.wide_shift(window_summary(context_spatial))  # (B, 3)
+                    now, hazards = now + shift[:, :1], hazards + shift[:, None, 1:]
                 out["now_logits"], out["hazard_logits"] = now, hazards
                 future_logits = switching_logits(now, hazards)  # (B, K)
             else:

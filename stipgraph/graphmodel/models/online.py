@@ -38,6 +38,7 @@ from stipgraph.graphmodel.models.layers import (
     switching_logits,
 )
 from stipgraph.graphmodel.models.motion import BOX_MOTION_LAGS, EGO_MOTION_LAGS, chain_motion
+from stipgraph.graphmodel.models.summary import window_summary
 
 FRAME_INPUTS = ("pedestrian", "context", "objects", "spatial", "object_mask", "context_spatial", "object_class")
 """One frame of the model's INPUT_KEYS: (P, Dp), (P, Dc), (P, N, Do), (P, N, 8), (P, N) bool, (P, 8), (P, N) int64."""
@@ -209,7 +210,9 @@ class OnlineGraphStep(nn.Module):
         self.history = max(BOX_MOTION_LAGS) if self.config.box_motion else 0
         if self.config.ego_motion:  # its lags, and its sums from the window's first row
             self.history = max(self.history, max(EGO_MOTION_LAGS), self.obs_frames - 1)
-        motion = self.config.box_motion or self.config.ego_motion
+        if model.wide is not None:  # the read-out window's summary: all its rows
+            self.history = max(self.history, self.obs_frames - 1)
+        motion = self.config.box_motion or self.config.ego_motion or model.wide is not None
         uses = ["pedestrian", "context_spatial"] if motion or model.has_edges else ["pedestrian"]
         if model.uses_context:
             uses.append("context")
@@ -232,21 +235,29 @@ class OnlineGraphStep(nn.Module):
 
     def example_inputs(self, count: int, objects: int, seed: int = 0) -> dict[str, torch.Tensor]:
         """Seeded inputs of `count` pedestrians with `objects` object slots, by `input_names` (rows 0, T + 3, ...;
-        random states): for tracing, exporting and checking an exported step."""
+        random states): for tracing, exporting and checking an exported step. The pedestrian's box (the first
+        four columns of `context_spatial` and its history) walks and grows as a tracked person's does: the
+        motion inputs and the wide path divide by its height."""
         generator = torch.Generator().manual_seed(seed)
         config = self.config
         classes = max(int(config.n_object_classes or 1), 1)
+        rows = self.history + 1
+        low = torch.rand(count, 1, 2, generator=generator) * 0.5 + 0.2 + (
+            torch.randn(count, rows, 2, generator=generator) * 0.005).cumsum(1)
+        size = torch.tensor([0.04, 0.12]) * (1.0 + 0.01 * torch.arange(rows).view(1, -1, 1))
+        spatial_rows = torch.randn(count, rows, 8, generator=generator) * 0.3
+        spatial_rows[..., :4] = torch.tensor([0.0, 0.0, 1.0, 1.0]) - torch.cat([low, low + size], dim=-1)
         values = {
             "pedestrian": torch.randn(count, config.pedestrian_dim, generator=generator),
             "context": torch.randn(count, config.context_dim, generator=generator),
             "objects": torch.randn(count, objects, config.object_dim, generator=generator),
             "spatial": torch.randn(count, objects, 8, generator=generator) * 0.3,
             "object_mask": torch.rand(count, objects, generator=generator) > 0.3,
-            "context_spatial": torch.randn(count, 8, generator=generator) * 0.3,
+            "context_spatial": spatial_rows[:, -1],
             "object_class": torch.randint(0, classes, (count, objects), generator=generator),
             "row": (torch.arange(count) * (self.obs_frames + 3)) % (4 * self.obs_frames),
             "state": torch.randn(count, self.chains, len(self.grus), self.hidden, generator=generator) * 0.5,
-            "box_history": torch.randn(count, self.history, 8, generator=generator) * 0.3,
+            "box_history": spatial_rows[:, :-1],
         }
         return {name: values[name] for name in self.input_names}
 
@@ -274,15 +285,15 @@ class OnlineGraphStep(nn.Module):
         complete = row - oldest * self.stride + 1 == self.obs_frames
         return reset, age, read, complete
 
-    def _pedestrian_input(self, pedestrian: torch.Tensor, context_spatial: torch.Tensor, history: torch.Tensor,
+    def _pedestrian_input(self, pedestrian: torch.Tensor, rows: torch.Tensor | None,
                           age: torch.Tensor) -> torch.Tensor:
         """The embedded pedestrian node input: (P, 1, H), or (P, C, H) with box or ego motion (each chain's
-        own window start decides which earlier rows its motion reads)."""
+        own window start decides which of the context_spatial `rows` (P, L + 1, 8), this one last, its motion
+        reads)."""
         model = self.model
         standard = model._standardise("pedestrian", pedestrian)  # (P, Dp)
-        if not self.history:
+        if not (self.config.box_motion or self.config.ego_motion):
             return model.embed_pedestrian(standard).unsqueeze(1)
-        rows = torch.cat([history, context_spatial.unsqueeze(1)], dim=1)  # (P, L + 1, 8)
         first = (rows.shape[1] - 1 - age.clamp(max=rows.shape[1] - 1)).long()  # (P, C): each chain's first row
         motion = chain_motion(rows, first, self.config.box_motion, self.config.ego_motion)  # (P, C, columns)
         linear = model.embed_pedestrian[0]  # Linear then ReLU: the features' half once per pedestrian
@@ -304,8 +315,9 @@ class OnlineGraphStep(nn.Module):
         if history is not None:
             first_row = (row == 0).view(-1, 1, 1)
             history = torch.where(first_row, context_spatial.unsqueeze(1).expand_as(history), history)
+        rows = None if history is None else torch.cat([history, context_spatial.unsqueeze(1)], dim=1)  # (P, L + 1, 8)
 
-        pedestrian = self._pedestrian_input(named["pedestrian"], context_spatial, history, age)  # (P, 1 or C, H)
+        pedestrian = self._pedestrian_input(named["pedestrian"], rows, age)  # (P, 1 or C, H)
         if "pedestrian_gru" in hidden:
             new["pedestrian_gru"] = _gru_cell(model.pedestrian_gru, _input_gates(model.pedestrian_gru, pedestrian),
                                               hidden["pedestrian_gru"])
@@ -362,13 +374,28 @@ class OnlineGraphStep(nn.Module):
             future = _unroll(model.prediction_gru, last, config.horizon_frames)  # (P, K, H)
         head = (model.future_head.weight, model.future_head.bias)
         if config.future_head == "switching":
-            future_logits = switching_logits(model.observed_head(last), _rows_linear(future, *head))
+            now, hazards = model.observed_head(last), _rows_linear(future, *head)  # (P, 1), (P, K, 2)
+            if model.wide is not None:
+                window_rows = context_spatial.unsqueeze(1) if rows is None else rows  # no history when T is 1
+                shift = model.wide_shift(self._read_summary(window_rows, age, read))  # (P, 3)
+                now, hazards = now + shift[:, :1], hazards + shift[:, None, 1:]
+            future_logits = switching_logits(now, hazards)
         else:
             future_logits = _rows_linear(future, *head).squeeze(-1)  # (P, K)
         outputs = (future_logits, complete, next_state)
-        if history is not None:
-            outputs += (torch.cat([history[:, 1:], context_spatial.unsqueeze(1)], dim=1),)
+        if rows is not None:
+            outputs += (rows[:, 1:],)
         return outputs
+
+    def _read_summary(self, rows: torch.Tensor, age: torch.Tensor, read: torch.Tensor) -> torch.Tensor:
+        """`window_summary` (P, SUMMARY_DIM) of the window read out, from the context_spatial `rows` (P, L + 1, 8),
+        this one last: its last T rows, those before its first row replaced by that row, and its length."""
+        total = rows.shape[1]
+        length = age.gather(1, read.view(-1, 1)).squeeze(1) + 1  # (P,)
+        wanted = torch.arange(total - self.obs_frames, total, device=rows.device).unsqueeze(0)  # (1, T)
+        index = torch.maximum(wanted, (total - length).unsqueeze(1))  # (P, T)
+        window = rows.gather(1, index.unsqueeze(-1).expand(-1, -1, rows.shape[-1]))  # (P, T, 8)
+        return window_summary(window, length)
 
     def _graph(self, pedestrian_state: torch.Tensor, context_state: torch.Tensor | None,
                object_state: torch.Tensor | None, mask: torch.Tensor | None, mask_f: torch.Tensor | None,
