@@ -13,7 +13,7 @@ from stipgraph.errors import InputError
 from stipgraph.graphmodel import registry
 from stipgraph.graphmodel.config import TrainConfig
 from stipgraph.graphmodel.models.config import settable_fields
-from stipgraph.graphmodel.recipes import recipe_settings
+from stipgraph.graphmodel.recipes import applicable, recipe_settings
 from stipgraph.graphmodel.tasks.location_windows import parse_trapezoid
 
 NOT_SETTABLE = frozenset({"cache", "out", "resume", "progress", "model", "architecture"})
@@ -85,12 +85,12 @@ def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = N
     training, architecture_fields = _fields(spec)
     options.update(parse_overrides(overrides, model, set(options)))
     protocol = (options.get("protocol") or _default(training["protocol"])) if "protocol" in training else None
-    given = set(options) | set(options.get("architecture") or {})
+    given = {**(options.get("architecture") or {}), **options}
     try:
         chosen = recipe_settings(recipe, model, protocol) if protocol else {}
     except ValueError as error:
         raise InputError(f"--recipe: {error}") from None
-    options.update({name: value for name, value in chosen.items() if name not in given})
+    options.update(applicable(chosen, given))
     if isinstance(options.get("trapezoid"), str):
         try:
             options["trapezoid"] = parse_trapezoid(options["trapezoid"])
