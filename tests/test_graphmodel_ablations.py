@@ -445,5 +445,15 @@ def test_wide_path_shifts_the_switching_logits_by_its_output():
     moved = dict(data, context_spatial=data["context_spatial"] + torch.linspace(0.0, 0.05, 5).view(1, -1, 1))
     assert not torch.allclose(outputs(wide, moved)["now_logits"] - outputs(plain, moved)["now_logits"],
                               outputs(wide, data)["now_logits"] - base["now_logits"])
+
+
+def test_wide_path_shifts_every_future_logit_of_the_papers_head():
+    plain, wide = model_of(), model_of(wide=True)
+    data = inputs()
+    torch.testing.assert_close(outputs(wide, data)["future_logits"], outputs(plain, data)["future_logits"])
+    with torch.no_grad():
+        wide.wide[2].bias.fill_(-0.6)
+    torch.testing.assert_close(outputs(wide, data)["future_logits"], outputs(plain, data)["future_logits"] - 0.6)
     with pytest.raises(ValueError, match="wide"):
-        config(wide=True)  # the paper's head has no now logit to shift
+        config(wide=True, temporal=False)  # no future head to shift
+

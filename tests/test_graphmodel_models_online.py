@@ -68,6 +68,7 @@ VARIANTS = [
     {"model": "concat", "ego_motion": True},
     {"model": "concat", "box_motion": True, "future_head": "switching"},
     {"future_head": "switching", "wide": True},
+    {"wide": True, "box_motion": True},
     {"ego_motion": True, "box_motion": True, "pedestrian_skip": True, "future_head": "switching", "wide": True},
 ]
 

@@ -21,7 +21,7 @@ def test_cv_recipe_fills_only_what_is_not_given():
     given = train_config(["hidden_size=64", "future_head=gru"], recipe="cv", cache="c.h5", out="run", epochs=3)
     assert given.epochs == 3 and given.architecture["hidden_size"] == 64 and given.architecture["future_head"] == "gru"
     assert given.architecture["pedestrian_skip"] is True  # the rest of the recipe still applies
-    assert chosen.architecture["wide"] is True and "wide" not in given.architecture  # it needs the switching head
+    assert chosen.architecture["wide"] is True and "wide" not in given.architecture  # chosen beside the switching head only
     benchmark = train_config(recipe="cv", cache="c.h5", out="run", protocol="benchmark")
     assert benchmark.architecture == {"ego_motion": True, "box_motion": True}
     assert benchmark.epochs == RECIPES["cv"]["graph"]["benchmark"]["epochs"]

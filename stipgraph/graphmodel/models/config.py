@@ -58,9 +58,10 @@ class ModelConfig:
     process: with s = sigmoid(the observed head at the last observed frame), the probability of
     crossing at future frame k is s * P(no stop by k) + (1 - s) * P(a start by k), each step's
     start and stop hazards read from the prediction GRU's state; "gru" is the paper's head.
-    `wide` (not in the paper) adds to that head's now, start and stop logits a small MLP's reading of
-    the window's box-motion summary (`models.summary`, boosted_switching's recogniser features),
-    standardised by train-split statistics, with its own weight decay and learning rate.
+    `wide` (not in the paper) adds a small MLP's reading of the window's box-motion summary
+    (`models.summary`, boosted_switching's recogniser features), standardised by train-split
+    statistics, with its own weight decay and learning rate, to the switching head's now, start and
+    stop logits, or to every future logit of the paper's head.
     """
 
     pedestrian_dim: int
@@ -93,7 +94,7 @@ class ModelConfig:
     node_dropout: float = 0.0  # training only: each object node of a window is dropped with this probability
     neighbour_dropout: float = 0.0  # training only: a window's context node and objects all dropped, this probability
     input_noise: float = 0.0  # training only: std of Gaussian noise on the standardised inputs
-    wide: bool = False  # True: the window's box-motion summary shifts the switching head's now and hazard logits
+    wide: bool = False  # True: the window's box-motion summary shifts the future head's logits
     wide_hidden: int = 32  # wide: hidden units of its small MLP
     wide_weight_decay: float = 0.01  # wide: the Adam weight decay of its parameters (the rest: weight_decay)
     wide_lr_scale: float = 10.0  # wide: its learning rate, a multiple of the rest's
@@ -120,8 +121,8 @@ class ModelConfig:
             raise ValueError("node_dropout, neighbour_dropout and dropout must be in [0, 1), input_noise >= 0")
         if (self.ego_motion or self.pedestrian_skip) and self.model not in ("graph", "concat"):
             raise ValueError("ego_motion and pedestrian_skip need model graph or concat")
-        if self.wide and self.future_head != "switching":
-            raise ValueError("wide shifts the switching head's logits: it needs future_head switching")
+        if self.wide and (self.model not in ("graph", "concat") or not self.temporal):
+            raise ValueError("wide shifts the future head's logits: it needs model graph or concat with temporal on")
         if self.wide_hidden < 1 or self.wide_weight_decay < 0 or self.wide_lr_scale <= 0:
             raise ValueError("wide_hidden and wide_lr_scale must be positive, wide_weight_decay >= 0")
         if self.cnn_layers < 1 or self.cnn_kernel < 1:

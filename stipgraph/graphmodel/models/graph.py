@@ -99,8 +99,9 @@ class GraphIntentModel(StandardisedModel):
             self.extra_context_gru = nn.GRU(hidden, hidden, batch_first=True)
         self.wide = None
         if config.wide:  # starts as no shift: its output layer is zero
+            shifts = 3 if config.future_head == "switching" else 1  # now, start and stop, or the one future logit
             self.wide = nn.Sequential(nn.Linear(SUMMARY_DIM, config.wide_hidden), nn.ReLU(),
-                                      nn.Linear(config.wide_hidden, 3))
+                                      nn.Linear(config.wide_hidden, shifts))
             nn.init.zeros_(self.wide[2].weight)
             nn.init.zeros_(self.wide[2].bias)
             self.register_buffer("summary_mean", torch.zeros(SUMMARY_DIM))
@@ -113,9 +114,14 @@ class GraphIntentModel(StandardisedModel):
         self.summary_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
         self.summary_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
 
-    def wide_shift(self, summary: torch.Tensor) -> torch.Tensor:
-        """The wide path: `window_summary` rows (B, SUMMARY_DIM) -> shifts (B, 3) of the now, start and stop logits."""
-        return self.wide((summary - self.summary_mean) / self.summary_std)
+    def wide_shift(self, summary: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """The wide path: `window_summary` rows (B, SUMMARY_DIM) -> the shift (B, 1) of the switching head's now logit
+        and the shifts (B, 1, 2) of its start and stop logits at every future step, or (None, the shift (B, 1) of
+        every future logit) for the paper's head."""
+        shift = self.wide((summary - self.summary_mean) / self.summary_std)
+        if self.config.future_head == "switching":
+            return shift[:, :1], shift[:, None, 1:]
+        return None, shift
 
     def _noisy(self, values: torch.Tensor) -> torch.Tensor:
         """Standardised inputs plus N(0, input_noise^2) while training (a regulariser); unchanged in eval."""
@@ -251,12 +257,14 @@ class GraphIntentModel(StandardisedModel):
                 now = self.observed_head(aggregated[:, -1])  # (B, 1): crossing at the last observed frame
                 hazards = self.future_head(self.dropout(future))  # (B, K, 2)
                 if self.wide is not None:
-                    shift = self.wide_shift(window_summary(context_spatial))  # (B, 3)
-                    now, hazards = now + shift[:, :1], hazards + shift[:, None, 1:]
+                    now_shift, step_shift = self.wide_shift(window_summary(context_spatial))
+                    now, hazards = now + now_shift, hazards + step_shift
                 out["now_logits"], out["hazard_logits"] = now, hazards
                 future_logits = switching_logits(now, hazards)  # (B, K)
             else:
                 future_logits = self.future_head(self.dropout(future)).squeeze(-1)  # (B, K)
+                if self.wide is not None:
+                    future_logits = future_logits + self.wide_shift(window_summary(context_spatial))[1]
         else:
             aggregated = self.aggregate_mlp(refined)  # (B, T, H)
             pooled = aggregated.mean(1) if config.temporal_pool == "mean" else aggregated[:, -1]  # (B, H)

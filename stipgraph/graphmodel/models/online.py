@@ -373,15 +373,19 @@ class OnlineGraphStep(nn.Module):
         else:
             future = _unroll(model.prediction_gru, last, config.horizon_frames)  # (P, K, H)
         head = (model.future_head.weight, model.future_head.bias)
+        shift = None
+        if model.wide is not None:  # no history when T is 1
+            window_rows = context_spatial.unsqueeze(1) if rows is None else rows
+            shift = model.wide_shift(self._read_summary(window_rows, age, read))
         if config.future_head == "switching":
             now, hazards = model.observed_head(last), _rows_linear(future, *head)  # (P, 1), (P, K, 2)
-            if model.wide is not None:
-                window_rows = context_spatial.unsqueeze(1) if rows is None else rows  # no history when T is 1
-                shift = model.wide_shift(self._read_summary(window_rows, age, read))  # (P, 3)
-                now, hazards = now + shift[:, :1], hazards + shift[:, None, 1:]
+            if shift is not None:
+                now, hazards = now + shift[0], hazards + shift[1]
             future_logits = switching_logits(now, hazards)
         else:
             future_logits = _rows_linear(future, *head).squeeze(-1)  # (P, K)
+            if shift is not None:
+                future_logits = future_logits + shift[1]
         outputs = (future_logits, complete, next_state)
         if rows is not None:
             outputs += (rows[:, 1:],)
