@@ -107,18 +107,15 @@ class GraphIntentModel(StandardisedModel):
             self.register_buffer("summary_mean", torch.zeros(SUMMARY_DIM))
             self.register_buffer("summary_std", torch.ones(SUMMARY_DIM))
 
-    @torch.no_grad()
     def set_summary_stats(self, mean, std) -> None:
         """Store the train windows' mean/std of `window_summary` (the wide path's standardisation); std < 1e-6 -> 1."""
-        std = torch.as_tensor(std, dtype=torch.float32)
-        self.summary_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-        self.summary_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+        self._store_stats("summary", mean, std)
 
     def wide_shift(self, summary: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
         """The wide path: `window_summary` rows (B, SUMMARY_DIM) -> the shift (B, 1) of the switching head's now logit
         and the shifts (B, 1, 2) of its start and stop logits at every future step, or (None, the shift (B, 1) of
         every future logit) for the paper's head."""
-        shift = self.wide((summary - self.summary_mean) / self.summary_std)
+        shift = self.wide(self._standardise("summary", summary))
         if self.config.future_head == "switching":
             return shift[:, :1], shift[:, None, 1:]
         return None, shift
@@ -253,18 +250,18 @@ class GraphIntentModel(StandardisedModel):
             aggregated, last = self.aggregate_gru(refined)  # (B, T, H), (1, B, H)
             seed = last.transpose(0, 1).expand(-1, horizon, -1)  # (B, K, H)
             future, _ = self.prediction_gru(seed.contiguous(), last)  # (B, K, H)
+            shift = None if self.wide is None else self.wide_shift(window_summary(context_spatial))
             if config.future_head == "switching":
                 now = self.observed_head(aggregated[:, -1])  # (B, 1): crossing at the last observed frame
                 hazards = self.future_head(self.dropout(future))  # (B, K, 2)
-                if self.wide is not None:
-                    now_shift, step_shift = self.wide_shift(window_summary(context_spatial))
-                    now, hazards = now + now_shift, hazards + step_shift
+                if shift is not None:
+                    now, hazards = now + shift[0], hazards + shift[1]
                 out["now_logits"], out["hazard_logits"] = now, hazards
                 future_logits = switching_logits(now, hazards)  # (B, K)
             else:
                 future_logits = self.future_head(self.dropout(future)).squeeze(-1)  # (B, K)
-                if self.wide is not None:
-                    future_logits = future_logits + self.wide_shift(window_summary(context_spatial))[1]
+                if shift is not None:
+                    future_logits = future_logits + shift[1]
         else:
             aggregated = self.aggregate_mlp(refined)  # (B, T, H)
             pooled = aggregated.mean(1) if config.temporal_pool == "mean" else aggregated[:, -1]  # (B, H)

@@ -158,12 +158,15 @@ class StandardisedModel(nn.Module):
     def set_feature_stats(self, stats: dict[str, tuple]) -> None:
         """Store train-split mean/std per input (names in FEATURE_STATS); std < 1e-6 becomes 1."""
         for name in FEATURE_STATS:
-            mean, std = stats[name]
-            mean = torch.as_tensor(mean, dtype=torch.float32)
-            std = torch.as_tensor(std, dtype=torch.float32)
-            std = torch.where(std < 1e-6, torch.ones_like(std), std)
-            getattr(self, f"{name}_mean").copy_(mean)
-            getattr(self, f"{name}_std").copy_(std)
+            self._store_stats(name, *stats[name])
+
+    @torch.no_grad()
+    def _store_stats(self, name: str, mean, std) -> None:
+        """Copy a mean/std into the `{name}_mean`/`{name}_std` buffers that `_standardise(name, ...)` reads; std < 1e-6
+        becomes 1."""
+        std = torch.as_tensor(std, dtype=torch.float32)
+        getattr(self, f"{name}_mean").copy_(torch.as_tensor(mean, dtype=torch.float32))
+        getattr(self, f"{name}_std").copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
 
     def _standardise(self, name: str, values: torch.Tensor) -> torch.Tensor:
         return (values - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")
