@@ -77,7 +77,8 @@ def frame(count: int, objects: int, config: ModelConfig, generator: torch.Genera
 class Runner:
     """One variant at one pedestrian count: `step()` processes the next frame."""
 
-    def __init__(self, variant: str, model: GraphIntentModel, count: int, args: argparse.Namespace):
+    def __init__(self, variant: str, model: GraphIntentModel, count: int, args: argparse.Namespace,
+                 sessions: dict[str, OnnxRuntimeStep]):
         self.variant, self.model, self.count = variant, model, count
         generator = torch.Generator().manual_seed(count)
         self.frames = [frame(count, args.objects, model.config, generator) for _ in range(8)]
@@ -103,8 +104,10 @@ class Runner:
                 print(f"stream.py: error: --onnx {path}: {str(error).strip().splitlines()[0]} (it must be a step of "
                       "this network and --stride)", file=sys.stderr)
                 raise SystemExit(2) from None
-        if variant == "onnxruntime":
-            self.function = OnnxRuntimeStep(self.online, threads=args.threads)
+        if variant == "onnxruntime":  # one export serves every pedestrian count: its P axis is dynamic
+            if variant not in sessions:
+                sessions[variant] = OnnxRuntimeStep(self.online, threads=args.threads)
+            self.function = sessions[variant]
         if variant == "torchscript":
             with warnings.catch_warnings(), torch.inference_mode():
                 warnings.simplefilter("ignore")
@@ -184,7 +187,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model = build(args)
     load_before = os.getloadavg()
-    runners = {(variant, count): Runner(variant, model, count, args)
+    sessions: dict[str, OnnxRuntimeStep] = {}
+    runners = {(variant, count): Runner(variant, model, count, args, sessions)
                for count in args.pedestrians for variant in variants}
     times: dict[tuple[str, int], tuple[list[float], list[float]]] = {key: ([], []) for key in runners}
     started = time.perf_counter()

@@ -17,7 +17,8 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "stream.py"
 
 
 def test_stream_benchmark_prints_latencies_and_settings():
-    args = [sys.executable, str(SCRIPT), "--pedestrians", "1", "3", "--hidden", "16", "--obs", "5", "--horizon", "4",
+    args = [sys.executable, str(SCRIPT), "--pedestrians", "1", "3", "--recipe", "paper", "--hidden", "16", "--obs", "5",
+            "--horizon", "4",
             "--steps", "3", "--warmup", "1", "--rounds", "1", "--stride", "2"]
     done = subprocess.run(args, capture_output=True, text=True, timeout=300, check=False,
                           env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
@@ -40,9 +41,9 @@ def _stream_module(monkeypatch):
 
 
 def test_stream_benchmark_times_an_exported_step_beside_its_own_and_refuses_another_network(tmp_path, monkeypatch):
-    common = ["--hidden", "16", "--obs", "5", "--horizon", "4"]
+    common = ["--recipe", "paper", "--hidden", "16", "--obs", "5", "--horizon", "4"]
     stream = _stream_module(monkeypatch)
-    options = argparse.Namespace(checkpoint=None, recipe="cv", hidden=16, edge=None, box_motion=False, horizon=4)
+    options = argparse.Namespace(checkpoint=None, recipe="paper", hidden=16, edge=None, box_motion=False, horizon=4)
     step = OnlineGraphStep(stream.build(options), 5)
     write_onnx(step, tuple(step.example_inputs(2, 3).values()), tmp_path / "earlier.onnx")
     args = [sys.executable, str(SCRIPT), "--pedestrians", "2", *common, "--steps", "3", "--warmup", "1",

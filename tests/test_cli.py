@@ -144,15 +144,20 @@ def test_sample_features_are_synthetic_and_say_so_first(tmp_path, dataset):
     assert (tmp_path / "out" / f"synthetic_{dataset}" / "synthetic_report.json").exists()
 
 
-def test_sample_jaad_features_read_the_bundled_annotations(tmp_path):
+def test_sample_jaad_features_read_the_bundled_annotations(jaad_root, tmp_path):
+    """`--sample` reads the 206 bundled videos; one shard of them keeps the test short."""
     out = tmp_path / "jaad.h5"
-    result = invoke("features", "--dataset", "jaad", "--sample", "--out", out, "--no-progress")
+    result = invoke("features", "--dataset", "jaad", "--sample", "--shard", "3/20", "--out", out, "--no-progress")
     assert result.exit_code == 0, result.output
     assert "bundled" in result.output.splitlines()[0]
     from stipgraph.cache.reader import open_cache
+    from stipgraph.datasets.jaad import list_videos
+    from stipgraph.extract.config import shard_videos
 
+    bundled = list_videos(jaad_root)
+    assert len(bundled) == 206
     with open_cache(out) as cache:
-        assert len(cache.videos()) == 206
+        assert sorted(cache.videos()) == shard_videos(bundled, (3, 20))
 
 
 def test_root_or_sample_and_a_root_of_another_dataset(two_video_root, tmp_path):

@@ -203,9 +203,10 @@ def test_window_boxes_come_from_the_context_spatial_input(tiny_cache):
 @pytest.mark.parametrize("protocol", ["paper", "benchmark"])
 def test_classical_run_directory_and_prediction(tiny_cache, tmp_path: Path, name, protocol):
     paper = protocol == "paper"
+    fewer_bags = {"gate_bags": 2} if name == "boosted_switching" else {}  # the default's 5 fits: a test of their own
     cfg = train_config(cache=tiny_cache, out=tmp_path / "run", model=name, protocol=protocol, subset="all",
                       obs_frames=10 if paper else None, horizon_frames=10, stride_frames=5, num_threads=1,
-                      progress=False)
+                      progress=False, **fewer_bags)
     summary = train.run(cfg)
     run = tmp_path / "run"
     for file in ("config.json", "model.skops", "metrics.csv", "calibration.json"):
@@ -311,7 +312,8 @@ def test_boosted_switching_fits_its_recogniser_on_denser_train_windows(tiny_cach
 
     monkeypatch.setattr(baselines, "fit_switching", recording)
     cfg = train_config(cache=tiny_cache, out=tmp_path / "run", model="boosted_switching", obs_frames=10,
-                      horizon_frames=6, stride_frames=10, gate_stride_frames=2, num_threads=1, progress=False)
+                      horizon_frames=6, stride_frames=10, gate_stride_frames=2, gate_bags=2, num_threads=1,
+                      progress=False)
     summary = train.run(cfg)
     assert len(seen["gate"]) > len(seen["experts"]) == summary["train_windows"]
     with open_cache(tiny_cache) as cache:

@@ -123,7 +123,7 @@ run_cv(cv_config(Path(sys.argv[1]), Path(sys.argv[3])))
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
 def test_a_killed_cv_resumes_to_the_uninterrupted_result(split_cache, cross_validated, tmp_path):
     _, reference = cross_validated
-    env = dict(os.environ, **{train.SLOW_EPOCH_ENV: "30"})
+    env = dict(os.environ, **{train.SLOW_EPOCH_ENV: "4"})  # time to kill it asleep after an epoch
     process = subprocess.Popen([sys.executable, "-c", CHILD, str(split_cache), str(Path(__file__).parent),
                                 str(tmp_path)], env=env, cwd=Path(__file__).parent, stderr=subprocess.PIPE)
     inside = tmp_path / "folds" / "r0_f1" / "run" / "last.pt"  # the second fold, after its first epoch

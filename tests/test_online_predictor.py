@@ -35,9 +35,13 @@ def compare_with_eval(run_dir, cache_path, root, videos, **options):
     expected = eval_probabilities(run_dir, cache_path)
     assert expected
     worst, compared = 0.0, 0
+    loaded = {}  # one predictor per frame size, reset between videos (an onnxruntime load exports the step)
     for video_id in videos:
         video = jaad.read_video(root, video_id)
-        predictor = OnlinePredictor.load(run_dir, video.width, video.height, patience=FOREVER, **options)
+        size = (video.width, video.height)
+        if size not in loaded:
+            loaded[size] = OnlinePredictor.load(run_dir, *size, patience=FOREVER, **options)
+        predictor = loaded[size]
         found = stream_video(predictor, video)
         for (v, track, row), probabilities in expected.items():
             if v != video_id:
