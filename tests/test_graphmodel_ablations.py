@@ -447,6 +447,34 @@ def test_wide_path_shifts_the_switching_logits_by_its_output():
                               outputs(wide, data)["now_logits"] - base["now_logits"])
 
 
+def test_wide_start_shifts_the_start_logit_by_the_summary_and_the_last_frames_scene():
+    switches = dict(future_head="switching", wide=True)
+    wide, start = model_of(**switches), model_of(**switches, wide_start=True)
+    data = inputs()
+    base = outputs(wide, data)
+    torch.testing.assert_close(outputs(start, data)["future_logits"], base["future_logits"])  # starts as no shift
+    with torch.no_grad():
+        start.wide_start[2].bias.fill_(0.5)
+    shifted = outputs(start, data)
+    torch.testing.assert_close(shifted["now_logits"], base["now_logits"])
+    torch.testing.assert_close(shifted["hazard_logits"], base["hazard_logits"] + torch.tensor([0.5, 0.0]))
+    with torch.no_grad():
+        start.wide_start[2].weight.normal_()
+    earlier, last = dict(data, context=data["context"].clone()), dict(data, context=data["context"].clone())
+    earlier["context"][:, 0] += 1.0
+    last["context"][:, -1] += 1.0
+
+    def start_shift(values):
+        return outputs(start, values)["hazard_logits"][..., 0] - outputs(wide, values)["hazard_logits"][..., 0]
+
+    reference = start_shift(data)
+    torch.testing.assert_close(start_shift(earlier), reference)  # only the last frame's scene is read
+    assert not torch.allclose(start_shift(last), reference)
+    for bad in (dict(wide_start=True), dict(wide_start=True, wide=True)):
+        with pytest.raises(ValueError, match="wide_start"):
+            config(**bad)
+
+
 def test_wide_path_shifts_every_future_logit_of_the_papers_head():
     plain, wide = model_of(), model_of(wide=True)
     data = inputs()

@@ -70,6 +70,8 @@ VARIANTS = [
     {"future_head": "switching", "wide": True},
     {"wide": True, "box_motion": True},
     {"ego_motion": True, "box_motion": True, "pedestrian_skip": True, "future_head": "switching", "wide": True},
+    {"ego_motion": True, "box_motion": True, "future_head": "switching", "wide": True, "wide_start": True},
+    {"features": "pedestrian_only", "future_head": "switching", "wide": True, "wide_start": True},
 ]
 
 
@@ -87,6 +89,9 @@ def test_step_equals_forward_on_each_window(switches, stride):
             model.summary_std.uniform_(0.5, 2.0)
             model.wide[2].weight.normal_(0.0, 0.1)
             model.wide[2].bias.normal_(0.0, 0.1)
+        if model.wide_start is not None:
+            model.wide_start[2].weight.normal_(0.0, 0.3)
+            model.wide_start[2].bias.normal_(0.0, 0.3)
     classes = switches.get("n_object_classes")
     inputs = random_model_inputs(batch=len(STARTS), frames=ROWS, seed=1, present_objects=1,
                                  object_classes=classes if classes else 0)

@@ -1,6 +1,6 @@
 """The graph model's wide path: `window_summary` equals boosted_switching's numpy window features (on whole
 windows and on shorter windows padded by their first row), and training standardises it by the train windows
-and penalises it by its own weight decay."""
+and penalises it (and its start MLP) by its own weight decay."""
 
 from __future__ import annotations
 
@@ -57,11 +57,14 @@ def test_a_shorter_window_padded_by_its_first_row_has_its_own_summary(length):
 
 
 def test_training_standardises_and_penalises_the_wide_path(tiny_cache, tmp_path):
-    run_dir = train_run(tiny_cache, tmp_path / "run", future_head="switching", wide=True, wide_weight_decay=0.05)
+    run_dir = train_run(tiny_cache, tmp_path / "run", future_head="switching", wide=True, wide_start=True,
+                        wide_weight_decay=0.05)
     model = rundir.load_run(run_dir).network
-    assert model.wide is not None and model.config.wide_weight_decay == 0.05
+    assert model.wide is not None and model.wide_start is not None and model.config.wide_weight_decay == 0.05
     assert not torch.allclose(model.summary_std, torch.ones(SUMMARY_DIM))
     assert float(model.wide[2].weight.abs().sum()) > 0  # trained away from its zero start
+    assert float(model.wide_start[2].weight.abs().sum()) > 0
     groups = torch.load(run_dir / rundir.LAST_FILE, map_location="cpu", weights_only=True)["optimiser"]["param_groups"]
-    wide_count = sum(parameter.numel() > 0 for parameter in model.wide.parameters())
+    wide_count = sum(parameter.numel() > 0 for module in (model.wide, model.wide_start)
+                     for parameter in module.parameters())
     assert [group["weight_decay"] for group in groups][1] == 0.05 and len(groups[1]["params"]) == wide_count

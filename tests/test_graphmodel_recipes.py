@@ -22,6 +22,9 @@ def test_cv_recipe_fills_only_what_is_not_given():
     assert given.epochs == 3 and given.architecture["hidden_size"] == 64 and given.architecture["future_head"] == "gru"
     assert given.architecture["pedestrian_skip"] is True  # the rest of the recipe still applies
     assert chosen.architecture["wide"] is True and "wide" not in given.architecture  # chosen beside the switching head only
+    assert chosen.architecture["wide_start"] is True and "wide_start" not in given.architecture
+    narrow = train_config(["wide=false"], recipe="cv", cache="c.h5", out="run")
+    assert narrow.architecture["future_head"] == "switching" and "wide_start" not in narrow.architecture  # needs wide
     benchmark = train_config(recipe="cv", cache="c.h5", out="run", protocol="benchmark")
     assert benchmark.architecture == {"ego_motion": True, "box_motion": True}
     assert benchmark.epochs == RECIPES["cv"]["graph"]["benchmark"]["epochs"]

@@ -207,9 +207,11 @@ def _parameter_groups(model: torch.nn.Module, lr: float) -> list[dict[str, Any]]
     wide = getattr(model, "wide", None)
     if wide is None:
         return [{"params": list(model.parameters())}]
-    own = {id(parameter) for parameter in wide.parameters()}
+    start = getattr(model, "wide_start", None)
+    wide_params = list(wide.parameters()) + ([] if start is None else list(start.parameters()))
+    own = {id(parameter) for parameter in wide_params}
     return [{"params": [parameter for parameter in model.parameters() if id(parameter) not in own]},
-            {"params": list(wide.parameters()), "weight_decay": model.config.wide_weight_decay,
+            {"params": wide_params, "weight_decay": model.config.wide_weight_decay,
              "lr": lr * model.config.wide_lr_scale}]
 
 

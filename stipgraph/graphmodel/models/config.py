@@ -61,7 +61,10 @@ class ModelConfig:
     `wide` (not in the paper) adds a small MLP's reading of the window's box-motion summary
     (`models.summary`, boosted_switching's recogniser features), standardised by train-split
     statistics, with its own weight decay and learning rate, to the switching head's now, start and
-    stop logits, or to every future logit of the paper's head.
+    stop logits, or to every future logit of the paper's head. `wide_start` (with `wide` and the
+    switching head) adds a second such MLP that reads the summary beside the standardised scene
+    context of the window's last frame and shifts the start logit alone, the inputs of
+    boosted_switching's start expert.
     """
 
     pedestrian_dim: int
@@ -98,6 +101,7 @@ class ModelConfig:
     wide_hidden: int = 32  # wide: hidden units of its small MLP
     wide_weight_decay: float = 0.01  # wide: the Adam weight decay of its parameters (the rest: weight_decay)
     wide_lr_scale: float = 10.0  # wide: its learning rate, a multiple of the rest's
+    wide_start: bool = False  # wide: a second MLP, of the summary and the last frame's scene context, shifts the start logit
 
     def __post_init__(self) -> None:
         if not 0 <= self.graph_layers <= 8:
@@ -125,6 +129,9 @@ class ModelConfig:
             raise ValueError("wide shifts the future head's logits: it needs model graph or concat with temporal on")
         if self.wide_hidden < 1 or self.wide_weight_decay < 0 or self.wide_lr_scale <= 0:
             raise ValueError("wide_hidden and wide_lr_scale must be positive, wide_weight_decay >= 0")
+        if self.wide_start and not (self.wide and self.future_head == "switching"):
+            raise ValueError("wide_start shifts the switching head's start logit in the wide path: it needs wide and "
+                             "future_head switching")
         if self.cnn_layers < 1 or self.cnn_kernel < 1:
             raise ValueError("cnn_layers and cnn_kernel must be positive")
 

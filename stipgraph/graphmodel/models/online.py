@@ -214,7 +214,7 @@ class OnlineGraphStep(nn.Module):
             self.history = max(self.history, self.obs_frames - 1)
         motion = self.config.box_motion or self.config.ego_motion or model.wide is not None
         uses = ["pedestrian", "context_spatial"] if motion or model.has_edges else ["pedestrian"]
-        if model.uses_context:
+        if model.uses_context or model.wide_start is not None:
             uses.append("context")
         if model.uses_objects:
             uses += ["objects", "spatial", "object_mask"]
@@ -376,7 +376,7 @@ class OnlineGraphStep(nn.Module):
         shift = None
         if model.wide is not None:  # no history when T is 1
             window_rows = context_spatial.unsqueeze(1) if rows is None else rows
-            shift = model.wide_shift(self._read_summary(window_rows, age, read))
+            shift = model.wide_shift(self._read_summary(window_rows, age, read), model.wide_scene(named.get("context")))
         if config.future_head == "switching":
             now, hazards = model.observed_head(last), _rows_linear(future, *head)  # (P, 1), (P, K, 2)
             if shift is not None:
