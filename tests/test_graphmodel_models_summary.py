@@ -62,8 +62,8 @@ def test_training_standardises_and_penalises_the_wide_path(tiny_cache, tmp_path)
     model = rundir.load_run(run_dir).network
     assert model.wide is not None and model.wide_start is not None and model.config.wide_weight_decay == 0.05
     assert not torch.allclose(model.summary_std, torch.ones(SUMMARY_DIM))
-    assert float(model.wide[2].weight.abs().sum()) > 0  # trained away from its zero start
-    assert float(model.wide_start[2].weight.abs().sum()) > 0
+    assert float(model.wide[2].weight.detach().abs().sum()) > 0  # trained away from its zero start
+    assert float(model.wide_start[2].weight.detach().abs().sum()) > 0
     groups = torch.load(run_dir / rundir.LAST_FILE, map_location="cpu", weights_only=True)["optimiser"]["param_groups"]
     wide_count = sum(parameter.numel() > 0 for module in (model.wide, model.wide_start)
                      for parameter in module.parameters())
