@@ -41,6 +41,14 @@ UNION_EXTRA = 17
 spatial vectors, and the fraction of object slots filled."""
 
 
+def _shift_mlp(inputs: int, hidden: int, shifts: int) -> nn.Sequential:
+    """Linear, ReLU, Linear to `shifts` logit shifts, its output layer zero: no shift until trained."""
+    mlp = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, shifts))
+    nn.init.zeros_(mlp[2].weight)
+    nn.init.zeros_(mlp[2].bias)
+    return mlp
+
+
 class GraphIntentModel(StandardisedModel):
     """Embeddings -> pedestrian/context GRUs -> graph convolution -> aggregating GRU -> prediction GRU.
 
@@ -98,45 +106,34 @@ class GraphIntentModel(StandardisedModel):
         if config.context_gru:
             self.extra_context_gru = nn.GRU(hidden, hidden, batch_first=True)
         self.wide = None
-        if config.wide:  # starts as no shift: its output layer is zero
+        if config.wide:
             shifts = 3 if config.future_head == "switching" else 1  # now, start and stop, or the one future logit
-            self.wide = nn.Sequential(nn.Linear(SUMMARY_DIM, config.wide_hidden), nn.ReLU(),
-                                      nn.Linear(config.wide_hidden, shifts))
-            nn.init.zeros_(self.wide[2].weight)
-            nn.init.zeros_(self.wide[2].bias)
+            self.wide = _shift_mlp(SUMMARY_DIM, config.wide_hidden, shifts)
             self.register_buffer("summary_mean", torch.zeros(SUMMARY_DIM))
             self.register_buffer("summary_std", torch.ones(SUMMARY_DIM))
         self.wide_start = None
-        if config.wide_start:  # the start logit's own MLP of the summary and the scene; starts as no shift
-            self.wide_start = nn.Sequential(nn.Linear(SUMMARY_DIM + config.context_dim, config.wide_hidden), nn.ReLU(),
-                                            nn.Linear(config.wide_hidden, 1))
-            nn.init.zeros_(self.wide_start[2].weight)
-            nn.init.zeros_(self.wide_start[2].bias)
+        if config.wide_start:  # the start logit's own MLP of the summary and the last frame's scene
+            self.wide_start = _shift_mlp(SUMMARY_DIM + config.context_dim, config.wide_hidden, 1)
 
     def set_summary_stats(self, mean, std) -> None:
         """Store the train windows' mean/std of `window_summary` (the wide path's standardisation); std < 1e-6 -> 1."""
         self._store_stats("summary", mean, std)
 
-    def wide_shift(self, summary: torch.Tensor, scene: torch.Tensor | None = None
+    def wide_shift(self, summary: torch.Tensor, context: torch.Tensor | None = None
                    ) -> tuple[torch.Tensor | None, torch.Tensor]:
         """The wide path: `window_summary` rows (B, SUMMARY_DIM) -> the shift (B, 1) of the switching head's now logit
         and the shifts (B, 1, 2) of its start and stop logits at every future step, or (None, the shift (B, 1) of
-        every future logit) for the paper's head. With `wide_start`, `scene` (B, Dc) holds the standardised context
-        of the window's last frame, which its MLP reads beside the summary for one more shift of the start logit."""
+        every future logit) for the paper's head. With `wide_start`, its MLP reads the summary beside `context`,
+        the raw context (B, Dc) of the window's last frame, standardised, for one more shift of the start logit."""
         reading = self._standardise("summary", summary)
         shift = self.wide(reading)
         if self.config.future_head != "switching":
             return None, shift
         per_step = shift[:, None, 1:]  # (B, 1, 2)
         if self.wide_start is not None:
-            start = self.wide_start(torch.cat([reading, scene], dim=-1))  # (B, 1)
+            start = self.wide_start(torch.cat([reading, self._standardise("context", context)], dim=-1))  # (B, 1)
             per_step = per_step + torch.cat([start, torch.zeros_like(start)], dim=-1).unsqueeze(1)
         return shift[:, :1], per_step
-
-    def wide_scene(self, context: torch.Tensor) -> torch.Tensor | None:
-        """What `wide_start` reads of the raw context (B, Dc) of a window's last frame: it standardised; None
-        without wide_start."""
-        return None if self.wide_start is None else self._standardise("context", context)
 
     def _noisy(self, values: torch.Tensor) -> torch.Tensor:
         """Standardised inputs plus N(0, input_noise^2) while training (a regulariser); unchanged in eval."""
@@ -268,8 +265,7 @@ class GraphIntentModel(StandardisedModel):
             aggregated, last = self.aggregate_gru(refined)  # (B, T, H), (1, B, H)
             seed = last.transpose(0, 1).expand(-1, horizon, -1)  # (B, K, H)
             future, _ = self.prediction_gru(seed.contiguous(), last)  # (B, K, H)
-            shift = None if self.wide is None else self.wide_shift(window_summary(context_spatial),
-                                                                   self.wide_scene(context[:, -1]))
+            shift = None if self.wide is None else self.wide_shift(window_summary(context_spatial), context[:, -1])
             if config.future_head == "switching":
                 now = self.observed_head(aggregated[:, -1])  # (B, 1): crossing at the last observed frame
                 hazards = self.future_head(self.dropout(future))  # (B, K, 2)

@@ -376,7 +376,7 @@ class OnlineGraphStep(nn.Module):
         shift = None
         if model.wide is not None:  # no history when T is 1
             window_rows = context_spatial.unsqueeze(1) if rows is None else rows
-            shift = model.wide_shift(self._read_summary(window_rows, age, read), model.wide_scene(named.get("context")))
+            shift = model.wide_shift(self._read_summary(window_rows, age, read), named.get("context"))
         if config.future_head == "switching":
             now, hazards = model.observed_head(last), _rows_linear(future, *head)  # (P, 1), (P, K, 2)
             if shift is not None:
