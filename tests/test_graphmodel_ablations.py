@@ -475,6 +475,27 @@ def test_wide_start_shifts_the_start_logit_by_the_summary_and_the_last_frames_sc
             config(**bad)
 
 
+def test_wide_observed_shifts_each_observed_frames_logit_by_the_window_up_to_that_frame():
+    switches = dict(future_head="switching", wide=True)
+    wide, observed = model_of(**switches), model_of(**switches, wide_observed=True)
+    with torch.no_grad():
+        wide.wide[2].weight.normal_()
+        wide.wide[2].bias.normal_()
+    observed.load_state_dict(wide.state_dict())
+    data = inputs()
+    full, plain = outputs(observed, data), outputs(wide, data)
+    torch.testing.assert_close(full["future_logits"], plain["future_logits"])  # the forecast is not changed
+    torch.testing.assert_close(full["observed_logits"][:, -1], full["now_logits"][:, 0])  # the last frame: the now logit
+    assert not torch.allclose(full["observed_logits"][:, -1], plain["observed_logits"][:, -1])
+    for frame in range(data["context_spatial"].shape[1]):  # frame t's logit is that of the window ending at t
+        shorter = {name: value[:, : frame + 1] for name, value in data.items()}
+        torch.testing.assert_close(full["observed_logits"][:, frame], outputs(observed, shorter)["now_logits"][:, 0],
+                                   atol=1e-5, rtol=1e-5)
+    for bad in (dict(wide_observed=True), dict(wide_observed=True, wide=True)):
+        with pytest.raises(ValueError, match="wide_observed"):
+            config(**bad)
+
+
 def test_wide_path_shifts_every_future_logit_of_the_papers_head():
     plain, wide = model_of(), model_of(wide=True)
     data = inputs()

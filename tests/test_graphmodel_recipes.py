@@ -24,7 +24,9 @@ def test_cv_recipe_fills_only_what_is_not_given():
     assert chosen.architecture["wide"] is True and "wide" not in given.architecture  # chosen beside the switching head only
     assert chosen.architecture["wide_start"] is True and "wide_start" not in given.architecture
     narrow = train_config(["wide=false"], recipe="cv", cache="c.h5", out="run")
-    assert narrow.architecture["future_head"] == "switching" and "wide_start" not in narrow.architecture  # needs wide
+    assert chosen.architecture["wide_observed"] is True and "wide_observed" not in given.architecture
+    assert narrow.architecture["future_head"] == "switching"  # the wide path's parts need it:
+    assert "wide_start" not in narrow.architecture and "wide_observed" not in narrow.architecture
     benchmark = train_config(recipe="cv", cache="c.h5", out="run", protocol="benchmark")
     assert benchmark.architecture == {"ego_motion": True, "box_motion": True}
     assert benchmark.epochs == RECIPES["cv"]["graph"]["benchmark"]["epochs"]

@@ -14,13 +14,13 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
             # ego-compensated motion, the pedestrian's own state beside the graph's, neighbourhood dropout,
             # a smaller and more regularised network, and the wide path (the window's box-motion summary
             # shifting the head's now and hazard logits, and the start logit by the summary and the last frame's
-            # scene context)
+            # scene context; its now shift is trained on every observed frame's label too)
             "paper": {"epochs": 8, "future_head": "switching", "switching_loss": "teacher", "onset_weight": 6.0,
                       "ego_motion": True, "box_motion": True, "pedestrian_skip": True, "neighbour_dropout": 0.85,
                       "hidden_size": 32, "edge_dim": 16, "dropout": 0.3, "weight_decay": 0.001, "input_noise": 0.1,
                       "node_dropout": 0.2, "aux_weight": 1.0, "observed_weight": 2.0,
                       "wide": True, "wide_hidden": 32, "wide_lr_scale": 10.0, "wide_weight_decay": 0.01,
-                      "wide_start": True},
+                      "wide_start": True, "wide_observed": True},
             # the paper's network with box and ego-compensated motion
             "benchmark": {"epochs": 15, "ego_motion": True, "box_motion": True},
         },
@@ -30,7 +30,8 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
 """recipe -> model -> protocol -> settings (training fields and model switches alike)."""
 DEFAULT_RECIPE = "cv"
 REQUIRES: dict[str, dict[str, Any]] = {"wide": {"future_head": "switching"},
-                                        "wide_start": {"future_head": "switching", "wide": True}}
+                                        "wide_start": {"future_head": "switching", "wide": True},
+                                        "wide_observed": {"future_head": "switching", "wide": True}}
 """A recipe setting that holds only beside these values: where the user changes one (`--set
 future_head=gru`), the recipe does not give it either."""
 

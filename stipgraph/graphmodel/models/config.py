@@ -64,7 +64,9 @@ class ModelConfig:
     stop logits, or to every future logit of the paper's head. `wide_start` (with `wide` and the
     switching head) adds a second such MLP that reads the summary beside the standardised scene
     context of the window's last frame and shifts the start logit alone, the inputs of
-    boosted_switching's start expert.
+    boosted_switching's start expert. `wide_observed` (with `wide` and the switching head) adds the
+    first MLP's now shift to every observed frame's crossing logit too, read from the window up to that
+    frame, so the MLP learns to recognise crossing from every observed frame, as the observed head does.
     """
 
     pedestrian_dim: int
@@ -102,6 +104,7 @@ class ModelConfig:
     wide_weight_decay: float = 0.01  # wide: the Adam weight decay of its parameters (the rest: weight_decay)
     wide_lr_scale: float = 10.0  # wide: its learning rate, a multiple of the rest's
     wide_start: bool = False  # wide: a second MLP, of the summary and the last frame's scene context, shifts the start logit
+    wide_observed: bool = False  # wide: its now shift also on every observed frame's logit (that frame's window)
 
     def __post_init__(self) -> None:
         if not 0 <= self.graph_layers <= 8:
@@ -132,6 +135,9 @@ class ModelConfig:
         if self.wide_start and not (self.wide and self.future_head == "switching"):
             raise ValueError("wide_start shifts the switching head's start logit in the wide path: it needs wide and "
                              "future_head switching")
+        if self.wide_observed and not (self.wide and self.future_head == "switching"):
+            raise ValueError("wide_observed adds the wide path's now shift to the observed frames' logits: it needs wide "
+                             "and future_head switching")
         if self.cnn_layers < 1 or self.cnn_kernel < 1:
             raise ValueError("cnn_layers and cnn_kernel must be positive")
 

@@ -135,6 +135,20 @@ class GraphIntentModel(StandardisedModel):
             per_step = per_step + torch.cat([start, torch.zeros_like(start)], dim=-1).unsqueeze(1)
         return shift[:, :1], per_step
 
+    def _observed_logits(self, aggregated: torch.Tensor, context_spatial: torch.Tensor) -> torch.Tensor:
+        """Each observed frame's crossing logit (B, T); with `wide_observed`, plus the wide path's now shift of the
+        window up to that frame (its earlier rows repeating its first, `window_summary`'s convention), which at
+        the last frame is the now logit's own shift."""
+        observed = self.observed_head(aggregated).squeeze(-1)
+        if not self.config.wide_observed:
+            return observed
+        batch, frames = context_spatial.shape[:2]
+        steps = torch.arange(frames, device=context_spatial.device)
+        index = (steps.view(-1, 1) - frames + 1 + steps.view(1, -1)).clamp(min=0)  # (T, T): row j of frame t's window
+        windows = context_spatial[:, index].reshape(batch * frames, frames, -1)  # (B * T, T, 8)
+        summary = window_summary(windows, (steps + 1).repeat(batch))
+        return observed + self.wide(self._standardise("summary", summary))[:, 0].view(batch, frames)
+
     def _noisy(self, values: torch.Tensor) -> torch.Tensor:
         """Standardised inputs plus N(0, input_noise^2) while training (a regulariser); unchanged in eval."""
         if not self.training or self.config.input_noise <= 0:
@@ -283,7 +297,7 @@ class GraphIntentModel(StandardisedModel):
             future_logits = self.future_direct_head(self.dropout(pooled))[:, :horizon]  # (B, K)
         result = {
             "future_logits": future_logits,
-            "observed_logits": self.observed_head(aggregated).squeeze(-1),  # (B, T)
+            "observed_logits": self._observed_logits(aggregated, context_spatial),  # (B, T)
             "aux_logits": self.aux_head(aggregated),  # (B, T, n_aux)
         }
         result.update(out)
