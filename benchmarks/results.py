@@ -269,7 +269,7 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "",
         "The graph rows run the graph model with the settings of its default recipe (`--recipe cv`, "
         "`stipgraph/graphmodel/recipes.py`), spelled out in their options. Those settings were chosen on these "
-        "same folds among some two dozen variants of the graph model (epochs, the switching head and its loss, box "
+        "same folds among some thirty variants of the graph model (epochs, the switching head and its loss, box "
         "and ego-compensated motion, the pedestrian skip, neighbourhood dropout 0 to 0.95 and node dropout, "
         "weight decay, network size, denser training windows, the start branch's weight 1, 3, 6 or 12, the wide "
         "path's learning rate, width and weight decay, a class-balanced start branch, the scene context beside the "
