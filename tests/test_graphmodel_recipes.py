@@ -23,8 +23,8 @@ def test_cv_recipe_fills_only_what_is_not_given():
     assert given.architecture["pedestrian_skip"] is True  # the rest of the recipe still applies
     assert chosen.architecture["wide"] is True and "wide" not in given.architecture  # chosen beside the switching head only
     assert chosen.architecture["wide_start"] is True and "wide_start" not in given.architecture
-    narrow = train_config(["wide=false"], recipe="cv", cache="c.h5", out="run")
     assert chosen.architecture["wide_observed"] is True and "wide_observed" not in given.architecture
+    narrow = train_config(["wide=false"], recipe="cv", cache="c.h5", out="run")
     assert narrow.architecture["future_head"] == "switching"  # the wide path's parts need it:
     assert "wide_start" not in narrow.architecture and "wide_observed" not in narrow.architecture
     benchmark = train_config(recipe="cv", cache="c.h5", out="run", protocol="benchmark")
