@@ -79,6 +79,10 @@ NAMES = {"accuracy_mean": "accuracy (mean over future frames)", "auc": "AUC", "o
          "auc_benchmark": "AUC (benchmark)", "f1": "F1", "accuracy": "accuracy"}
 COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
 README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
+LONGEST_FIRST = ("benchmark_all_graph", "paper_h30_boosted_switching", "paper_h90_boosted_switching",
+                 "benchmark_all_concat", "benchmark_all_boosted_switching")
+"""The cross-validations that took longest (JAAD_all's graph model alone about a quarter of the whole), started
+first so that the jobs finish close together; the rest follow in table order."""
 
 
 def stipgraph(*args: str) -> None:
@@ -282,9 +286,12 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         "added to every observed frame's crossing logit, read from the window up to that frame, and a second MLP "
         "reading the summary beside the last frame's scene context shifting the start logit); under the "
         "benchmark protocol it is the paper's network with the two motion inputs (the "
-        "paper-protocol recipe did much worse on JAAD_beh). The intervals resample videos, not training runs: "
+        "paper-protocol recipe did much worse on JAAD_beh; fewer epochs and training windows nearer the event "
+        "were no better). The intervals resample videos, not training runs: "
         "the graph row at 30 frames with the previous recipe (no start-branch weight) run with `--seed 0`, `1` and "
-        "`2` spanned 0.008 of accuracy_mean, 0.009 of AUC and 0.009 of onset AUC.",
+        "`2` spanned 0.008 of accuracy_mean, 0.009 of AUC and 0.009 of onset AUC. On JAAD_beh the seed moves the "
+        "rows far more: with seeds 0, 1 and 2 on one thread, the graph model's AUC (benchmark) spanned 0.621 to "
+        "0.628 and concat's 0.583 to 0.635 (the README).",
         "",
     ]
     for protocol in (*PROTOCOLS, "paper_h60"):
@@ -350,6 +357,7 @@ def main(argv: list[str] | None = None) -> None:
 
     commands = {name: " ".join(options) for name, options in selected.items()}
     todo = [(name, options) for name, options in selected.items() if not finished(args.out / "cv" / f"{name}.json")]
+    todo.sort(key=lambda item: LONGEST_FIRST.index(item[0]) if item[0] in LONGEST_FIRST else len(LONGEST_FIRST))
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # each job is a `stipgraph cv` process of its own
         for done in [pool.submit(cross_validate, name, options) for name, options in todo]:
             done.result()
