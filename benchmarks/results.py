@@ -81,7 +81,7 @@ COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "prec
 README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
 LONGEST_FIRST = ("benchmark_all_graph", "paper_h30_boosted_switching", "paper_h90_boosted_switching",
                  "benchmark_all_concat", "benchmark_all_boosted_switching")
-"""The cross-validations that took longest (JAAD_all's graph model alone about a quarter of the whole), started
+"""The cross-validations that took longest (JAAD_all's graph model alone about a sixth of the whole), started
 first so that the jobs finish close together; the rest follow in table order."""
 
 
