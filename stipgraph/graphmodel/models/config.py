@@ -132,12 +132,10 @@ class ModelConfig:
             raise ValueError("wide shifts the future head's logits: it needs model graph or concat with temporal on")
         if self.wide_hidden < 1 or self.wide_weight_decay < 0 or self.wide_lr_scale <= 0:
             raise ValueError("wide_hidden and wide_lr_scale must be positive, wide_weight_decay >= 0")
-        if self.wide_start and not (self.wide and self.future_head == "switching"):
-            raise ValueError("wide_start shifts the switching head's start logit in the wide path: it needs wide and "
-                             "future_head switching")
-        if self.wide_observed and not (self.wide and self.future_head == "switching"):
-            raise ValueError("wide_observed adds the wide path's now shift to the observed frames' logits: it needs wide "
-                             "and future_head switching")
+        for part, what in (("wide_start", "shifts the switching head's start logit in the wide path"),
+                           ("wide_observed", "adds the wide path's now shift to the observed frames' logits")):
+            if getattr(self, part) and not (self.wide and self.future_head == "switching"):
+                raise ValueError(f"{part} {what}: it needs wide and future_head switching")
         if self.cnn_layers < 1 or self.cnn_kernel < 1:
             raise ValueError("cnn_layers and cnn_kernel must be positive")
 
