@@ -14,7 +14,8 @@ measures, best of `--repeat` in this process:
   windows, already built. `windows_per_s` is the first model's.
 - eval: the whole of `stipgraph eval` (`evaluate.run`): open and check the cache, load the run, build the
   split's windows from the cache, predict, every metric of the protocol and the onset subset, calibration
-  (already fitted by training, so read, not refitted). `eval_windows_per_s` is the first model's.
+  (already fitted by training, so read, not refitted) and the video-bootstrap intervals (`--bootstrap`
+  draws, eval's default 1000). `eval_windows_per_s` is the first model's.
 
 Neither includes stage one (extraction, reported as `extract_seconds`) or the imports.
 """
@@ -84,7 +85,7 @@ def measure_model(model: str, cache: Path, folder: Path, args: argparse.Namespac
     loaded.predict(samples, loaded.horizon)  # warm-up: first-call allocations are not throughput
     predict_seconds, _ = best_of(args.repeat, lambda: loaded.predict(samples, loaded.horizon))
     eval_cfg = EvalConfig(cache=cache, checkpoint=run_dir, split=args.split, batch_size=args.batch_size,
-                          device=args.device, num_threads=args.threads)
+                          device=args.device, num_threads=args.threads, bootstrap=args.bootstrap)
     eval_seconds, result = best_of(args.repeat, lambda: evaluate.run(eval_cfg))
     return {
         "windows": windows,
@@ -108,6 +109,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeat", type=int, default=5, help="timings kept: the fastest of this many")
+    parser.add_argument("--bootstrap", type=int, default=EvalConfig.bootstrap,
+                        help="eval's video-bootstrap draws behind its intervals (0: none) [default: eval's, "
+                             f"{EvalConfig.bootstrap}]")
     return parser.parse_args(argv)
 
 
@@ -128,6 +132,7 @@ def main(argv: list[str] | None = None) -> None:
         "settings": {"cache": str(args.cache) if args.cache else "bundled JAAD annotations, geometry mode",
                      "split": args.split, "protocol": "paper", "obs_frames": 30, "horizon": args.horizon,
                      "batch_size": args.batch_size, "threads": args.threads, "device": args.device,
+                     "bootstrap": args.bootstrap,
                      "repeat": args.repeat},
         "machine": {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
                     "load_average_1min": round(os.getloadavg()[0], 2)},

@@ -87,11 +87,20 @@ def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Pat
         program.save(str(temporary))
 
 
+def _refuse_run_files(out: Path, run_dir: Path) -> None:
+    """An export must not overwrite a file of the run it reads (`--out RUN/model.pt`): it would destroy the run."""
+    for target in (out, example_path(out)):
+        if (target.name in rundir.RUN_FILES and target.exists()
+                and target.resolve().parent == Path(run_dir).resolve()):
+            raise InputError("is a file of the run being exported; give --out another path", path=target)
+
+
 def export(checkpoint: Path, format: str, out: Path, stride: int = 1) -> dict[str, Any]:
     """Write the online step of a run as `format` at `out` and its example beside it; returns what was written."""
     if format not in FORMATS:
         raise InputError(f"unknown export format {format!r}; expected one of {', '.join(FORMATS)}")
     step, run = online_step(checkpoint, stride)
+    _refuse_run_files(Path(out), run.run_dir)
     named = example_inputs(step, run)
     inputs = tuple(named.values())
     with torch.inference_mode():

@@ -1,5 +1,6 @@
-"""Bytes, text, JSON or any writer's output -> files that appear whole or not at all; files -> SHA-256
-digests; values -> canonical JSON. The one copy of each that the package uses."""
+"""Bytes, text, JSON or any writer's output -> files that appear whole or not at all; output paths -> one
+InputError before any work when they cannot be written; files -> SHA-256 digests; values -> canonical JSON.
+The one copy of each that the package uses."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
+
+from stipgraph.errors import InputError
 
 
 def canonical_json(value: Any) -> str:
@@ -43,21 +46,81 @@ def fsync_path(path: str | Path) -> None:
         os.close(descriptor)
 
 
+def _existing_ancestor(path: Path) -> Path:
+    """The nearest folder above `path` that exists (or the first thing in the way that is not a folder)."""
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    return ancestor
+
+
+def _check_parent(path: Path) -> None:
+    """Refuse `path` when the folder it goes in cannot be made or written: a file where a folder must be,
+    or a folder without write permission."""
+    ancestor = _existing_ancestor(path)
+    if not ancestor.is_dir():
+        raise InputError(f"cannot be written: {ancestor} is a file, not a directory", path)
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"cannot be written: the directory {ancestor} is not writable", path)
+
+
+def check_output_file(path: str | Path) -> Path:
+    """Refuse, before any work, an output file that cannot be written: a directory at `path`, a file in
+    the way of its folder, an unwritable folder; one InputError naming `path` as given."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError("is a directory, not a file; give the path of a file to write", path)
+    _check_parent(path)
+    return path
+
+
+def check_output_folder(path: str | Path) -> Path:
+    """Refuse, before any work, an output folder that cannot be made or written: a file at `path` or in
+    the way above it, an unwritable folder; one InputError naming `path` as given."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError("is a file, not a directory; give a directory to write into", path)
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise InputError("is a directory that is not writable", path)
+        return path
+    _check_parent(path)
+    return path
+
+
 def temporary_path(path: str | Path) -> Path:
     """`<path>.tmp`: where an atomic write puts its bytes before they replace `path`."""
     return Path(f"{path}.tmp")
 
 
+def _name_target(error: OSError, temporary: Path, path: Path) -> OSError:
+    """The same error naming `path` wherever it named `temporary`, a file the user never gave."""
+    if error.filename is not None and str(error.filename) == str(temporary):
+        error.filename = str(path)
+    if error.filename2 is not None and str(error.filename2) in (str(temporary), str(path)):
+        error.filename2 = None if str(error.filename) == str(path) else str(path)
+    if error.filename is None:  # a message of its own (h5py): the name may be inside it
+        error.args = tuple(arg.replace(str(temporary), str(path)) if isinstance(arg, str) else arg
+                           for arg in error.args)
+    return error
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield `<path>.tmp` to write; on success fsync it, rename it over `path` and fsync the folder;
-    on any failure remove it, so `path` keeps its earlier content (or stays absent)."""
+    on any failure remove it, so `path` keeps its earlier content (or stays absent). An OSError names
+    `path`, never the temporary file; a directory at `path` is refused before anything is written."""
     path = Path(path)
     temporary = temporary_path(path)
+    if path.is_dir():
+        raise InputError("is a directory, not a file; give the path of a file to write", path)
     try:
         yield temporary
         fsync_path(temporary)
         os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        raise _name_target(error, temporary, path)
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
@@ -65,8 +128,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def write_atomic(path: str | Path, write: Callable[[IO[bytes]], Any]) -> Path:
-    """Call `write(handle)` on the temporary file of `atomic_path` and put it in place."""
-    path = Path(path)
+    """Call `write(handle)` on the temporary file of `atomic_path` and put it in place (its folder made
+    first, once `check_output_file` finds nothing in the way)."""
+    path = check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as temporary:
         with open(temporary, "wb") as handle:

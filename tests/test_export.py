@@ -6,6 +6,7 @@ an unknown format)."""
 from __future__ import annotations
 
 import importlib.util
+import shutil
 
 import numpy as np
 import pytest
@@ -114,6 +115,18 @@ def test_refusals(run_dir, tiny_cache, tmp_path, monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnxruntime" else real(name, *a))
     with pytest.raises(InputError, match="needs the onnxruntime package"):
         OnlinePredictor.load(run_dir, 1920, 1080, onnxruntime=True)
+
+
+def test_export_never_overwrites_the_runs_own_files(run_dir, tmp_path):
+    own = tmp_path / "own"
+    shutil.copytree(run_dir, own)
+    before = {p.name: p.read_bytes() for p in own.iterdir() if p.is_file()}
+    one_line_failure(invoke("export", "--checkpoint", own, "--format", "torchscript", "--out", own / "model.pt"),
+                     "is a file of the run being exported")
+    assert {p.name: p.read_bytes() for p in own.iterdir() if p.is_file()} == before
+    done = invoke("export", "--checkpoint", own, "--format", "torchscript", "--out", own / "step.pt")
+    again = invoke("export", "--checkpoint", own, "--format", "torchscript", "--out", own / "step.pt")
+    assert done.exit_code == again.exit_code == 0, again.output  # a file of its own beside the run is fine
 
 
 def test_the_package_imports_without_onnx():

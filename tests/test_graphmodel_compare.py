@@ -96,3 +96,37 @@ def test_compare_refuses_other_windows_and_a_missing_pooled_file(split_cache, tm
     assert done.exit_code == 2 and "belongs to another one" in done.output  # h6's file replaced by h4's
     done = runner.invoke(main, ["compare", str(tmp_path / "h4" / "cv.json"), str(tmp_path / "h6" / "cv.json")])
     assert done.exit_code == 2 and "no pooled.npz" in done.output and "cv.json" in done.output
+
+
+def write_cross_validation(folder, name: str, pooled: Pooled):
+    """A `stipgraph cv` JSON and its folds folder's pooled.npz, as cv writes them, for `pooled`'s windows."""
+    json_path = folder / f"{name}.json"
+    json_path.write_text(json.dumps({"value": pooled.value, "windows": len(pooled.keys)}))
+    (folder / f"{name}.folds").mkdir()
+    videos, tracks, starts = zip(*pooled.keys)
+    np.savez(folder / f"{name}.folds" / "pooled.npz", window_video=np.array(videos), window_track=np.array(tracks),
+             window_start=np.array(starts), labels=pooled.labels, prob=pooled.prob, videos=pooled.videos,
+             onset=pooled.onset)
+    return json_path
+
+
+@pytest.mark.parametrize("damage", ["cut", "foreign", "array missing"])
+def test_a_damaged_pooled_file_is_one_line_naming_it(tmp_path, damage):
+    good, plain = planted(videos=6, per_video=4)
+    first, second = write_cross_validation(tmp_path, "a", good), write_cross_validation(tmp_path, "b", plain)
+    runner = CliRunner()
+    assert runner.invoke(main, ["compare", str(first), str(second), "--bootstrap", "20"]).exit_code == 0
+    npz = tmp_path / "a.folds" / "pooled.npz"
+    if damage == "cut":
+        npz.write_bytes(npz.read_bytes()[:100])
+    elif damage == "foreign":
+        npz.write_text("not an archive\n")
+    else:
+        with np.load(npz) as data:
+            kept = {name: data[name] for name in data.files if name != "labels"}
+        np.savez(npz, **kept)
+    done = runner.invoke(main, ["compare", str(first), str(second), "--bootstrap", "20"])
+    assert done.exit_code == 2, (done.output, done.exception)
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in done.output, done.output
+    assert lines[0].startswith(f"error: {npz}: damaged") and "command again" in lines[0], lines[0]

@@ -81,7 +81,7 @@ def test_refuses_a_mismatched_cache(run_dir, tiny_cache, tmp_path, key, value):
     copy = _retarget(run_dir, tmp_path, key, value)
     with pytest.raises(InputError, match=f"cache {key}") as error:
         evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=copy))
-    assert "config.json" in str(error.value) and "model.pt" in str(error.value)
+    assert f"the run {copy} was trained on" in str(error.value)  # which run, as an ensemble of several needs
 
 
 def test_refuses_disagreeing_run_files(run_dir, tiny_cache, tmp_path):

@@ -21,7 +21,8 @@ from stipgraph.errors import InputError
 from stipgraph.graphmodel import engine, train
 from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
 from stipgraph.graphmodel.options import train_config
-from stipgraph.graphmodel.rundir import LAST_FILE
+from stipgraph.graphmodel.run_replace import REPLACED_DIR
+from stipgraph.graphmodel.rundir import LAST_FILE, load_run
 from stipgraph.graphmodel.runlog import METRICS_FILE
 from stipgraph.graphmodel.tasks.crossing import CROSSING, WindowLoss
 
@@ -182,6 +183,70 @@ def test_fresh_start_replaces_the_previous_runs_state(split_cache, tmp_path):
     assert summary["resumed_from"] is None
     assert torch.load(tmp_path / "last.pt", weights_only=True)["epoch"] == 1
     assert [int(r["epoch"]) for r in metric_rows(tmp_path / "metrics.csv")] == [1]
+
+
+def run_files(out: Path) -> dict[str, bytes]:
+    """The bytes of every file a run wrote (TensorBoard's event files aside: they name their host and time)."""
+    return {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+
+def test_a_failed_retrain_puts_the_previous_run_back(split_cache, tmp_path):
+    train.run(config(split_cache, tmp_path, epochs=1))
+    before = run_files(tmp_path)
+    assert {"model.pt", "last.pt", "config.json", "metrics.csv", "train.log"} <= set(before)
+    with pytest.raises(train.TrainingDiverged, match="the run the folder held before is put back") as error:
+        train.run(config(split_cache, tmp_path, epochs=2, lr=1e30, grad_clip=0.0))
+    assert "nothing kept" not in str(error.value)
+    assert run_files(tmp_path) == before and not (tmp_path / REPLACED_DIR).exists()
+    with pytest.raises(InputError, match="cannot initialise from this run"):
+        train.run(config(split_cache, tmp_path, epochs=1, init=str(tmp_path / "no_such_run")))
+    assert run_files(tmp_path) == before and not (tmp_path / REPLACED_DIR).exists()
+    assert load_run(tmp_path).epoch == 1
+
+
+def test_an_interrupted_retrain_keeps_the_previous_run_until_one_finishes(split_cache, tmp_path, monkeypatch):
+    train.run(config(split_cache, tmp_path, epochs=1))
+    before = run_files(tmp_path)
+    real_epoch, epochs = engine.train_one_epoch, [0]
+
+    def interrupted(*args, **kwargs):
+        epochs[0] += 1
+        if epochs[0] == 2:
+            raise KeyboardInterrupt
+        return real_epoch(*args, **kwargs)
+
+    monkeypatch.setattr(engine, "train_one_epoch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train.run(config(split_cache, tmp_path, epochs=3, seed=5))
+    assert run_files(tmp_path / REPLACED_DIR) == before  # the earlier run waits
+    assert torch.load(tmp_path / LAST_FILE, weights_only=True)["epoch"] == 1  # the new one can be resumed
+    with pytest.raises(train.TrainingDiverged, match="put back"):  # a fresh retrain fails: the earlier run is back
+        train.run(config(split_cache, tmp_path, epochs=2, lr=1e30, grad_clip=0.0))
+    assert run_files(tmp_path) == before and not (tmp_path / REPLACED_DIR).exists()
+    epochs[0] = 0
+    with pytest.raises(KeyboardInterrupt):
+        train.run(config(split_cache, tmp_path, epochs=3, seed=5))
+    summary = train.run(config(split_cache, tmp_path, epochs=3, seed=5, resume=True))
+    assert summary["resumed_from"] == 1 and summary["epochs_run"] == 3
+    assert not (tmp_path / REPLACED_DIR).exists() and load_run(tmp_path).config["train"]["seed"] == 5
+
+
+@pytest.mark.parametrize("model", ["graph", "boosted"])
+def test_a_cross_validation_of_another_cache_is_refused_before_training(split_cache, tmp_path, model, monkeypatch):
+    base = dict(cache=str(split_cache), out=str(tmp_path), obs_frames=10, horizon_frames=6, stride_frames=10,
+                num_threads=1, progress=False, model=model, **({"epochs": 1} if model == "graph" else {}))
+    train.run(train_config(**base))
+    before = run_files(tmp_path)
+    with open_cache(split_cache) as cache:
+        identity = dict(cache.identity(), config_hash="another")
+    cv_json = tmp_path.parent / f"{tmp_path.name}_cv.json"
+    cv_json.write_text(json.dumps({"train": {}, "model": model, "calibration": {"temperature": 1.0},
+                                   "cache": identity}))
+    monkeypatch.setattr(engine, "train_one_epoch", lambda *a, **k: pytest.fail("trained before the check"))
+    monkeypatch.setattr(train.classical, "fit", lambda *a, **k: pytest.fail("fitted before the check"))
+    with pytest.raises(InputError, match="this cross-validation ran on another cache"):
+        train.run(train_config(**base, train_splits=("train", "val"), from_cv=str(cv_json)))
+    assert run_files(tmp_path) == before
 
 
 def test_early_stopping_after_patience_epochs(split_cache, tmp_path, monkeypatch):

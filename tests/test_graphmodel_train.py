@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import fractions
 import importlib.util
 import json
+import shutil
 
 import pytest
 import torch
@@ -83,6 +85,22 @@ def test_checkpoint_loads_with_weights_only(trained, tiny_cache):
     with open_cache(tiny_cache) as cache:
         stats = samples_of(cache, "train", obs=10, horizon=6).feature_stats()
     torch.testing.assert_close(model.pedestrian_mean, torch.as_tensor(stats["pedestrian"][0]))
+
+
+def test_a_weights_file_that_is_not_weights_is_one_line_and_never_unpickled(trained, tiny_cache, tmp_path):
+    out, _ = trained
+    shutil.copytree(out, tmp_path / "run")
+    weights = tmp_path / "run" / "model.pt"
+    torch.save({"state_dict": {}, "config": {}, "epoch": fractions.Fraction(1, 2)}, weights)
+    with pytest.raises(InputError, match="holds pickled Python objects.*never unpickles") as error:
+        rundir.load_run(tmp_path / "run")
+    assert "\n" not in str(error.value) and "weights_only" not in str(error.value)
+    torch.jit.trace(torch.nn.Linear(2, 2), torch.zeros(1, 2)).save(str(weights))
+    with pytest.raises(InputError, match="is a TorchScript archive"):
+        rundir.load_run(tmp_path / "run")
+    weights.write_bytes(b"not a torch file")
+    with pytest.raises(InputError, match=r"model.pt: not a readable checkpoint \(damaged"):
+        rundir.load_run(tmp_path / "run")
 
 
 def test_same_seed_same_metrics(tiny_cache, tmp_path):

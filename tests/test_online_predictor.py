@@ -7,6 +7,7 @@ patience, and are dropped after it; calibration and refusals."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +169,19 @@ def test_top_level_names_import_lazily():
     assert stipgraph.OnlinePredictor is OnlinePredictor and stipgraph.Pedestrian is Pedestrian
     with pytest.raises(AttributeError, match="no attribute 'NoSuchThing'"):
         _ = stipgraph.NoSuchThing
+
+
+def test_the_readme_example_runs_as_written(graph_run):
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    start = readme.index("    from stipgraph import OnlinePredictor, Pedestrian")
+    block = []
+    for line in readme[start:]:
+        if not line.startswith("    "):
+            break
+        block.append(line[4:])
+    code = "\n".join(block).replace('"runs/paper_h30"', repr(str(graph_run)))
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    forecast = namespace["forecasts"]["ped_3"]
+    assert forecast.probabilities.shape == (HORIZON,) and forecast.complete
+    assert np.all((forecast.probabilities > 0) & (forecast.probabilities < 1))

@@ -90,13 +90,40 @@ def root_problems(handle: h5py.File, path: Path) -> tuple[dict[str, Any] | None,
     return attrs, problems
 
 
+def cache_file_problem(path: Path) -> InputError | None:
+    """What keeps `path` from being opened as a cache file at all: missing, a directory, not a file."""
+    if path.is_dir():
+        return InputError("is a directory, not a feature cache file (give the path of its X.h5 file)", path)
+    if not path.exists():
+        return InputError("feature cache does not exist (run `stipgraph features` first)", path)
+    if not path.is_file():
+        return InputError("is not a regular file, so not a feature cache", path)
+    return None
+
+
+def index_file_problem(index_file: Path) -> InputError | None:
+    """What keeps the index beside a cache from being read at all: missing, a directory, not a file."""
+    if index_file.is_dir():
+        return InputError("the cache's Parquet index path is a directory, not the index file; move it away "
+                          "and re-extract the cache", index_file)
+    if not index_file.exists():
+        return InputError("the cache's Parquet index is missing beside it", index_file)
+    if not index_file.is_file():
+        return InputError("the cache's Parquet index path is not a regular file", index_file)
+    return None
+
+
 def index_problems(
     attrs: Mapping[str, Any], index_file: Path, path: Path
 ) -> tuple[list[dict] | None, list[InputError]]:
     """The index rows (None if unreadable) and what is wrong with the Parquet file itself."""
-    if not index_file.exists():
-        return None, [InputError("the cache's Parquet index is missing beside it", index_file)]
-    digest = sha256_file(index_file)
+    problem = index_file_problem(index_file)
+    if problem is not None:
+        return None, [problem]
+    try:
+        digest = sha256_file(index_file)
+    except OSError as error:
+        return None, [InputError(f"unreadable Parquet index ({error.strerror or reason(error)})", index_file)]
     if digest != attrs.get("index_sha256"):
         return None, [InputError(f"this index does not belong to {path.name} (checksum differs)", index_file)]
     try:
@@ -284,8 +311,9 @@ def check_cache(path: str | Path) -> CheckReport:
     def add(errors: list[InputError]) -> None:
         report.problems.extend(CacheProblem.from_error(error) for error in errors)
 
-    if not path.is_file():
-        add([InputError("feature cache does not exist", path)])
+    problem = cache_file_problem(path)
+    if problem is not None:
+        add([problem])
         return report
     if not h5py.is_hdf5(path):
         add([InputError("not an HDF5 file", path)])

@@ -11,7 +11,7 @@ import h5py
 
 from stipgraph.cache.lock import extraction_lock, lock_path
 from stipgraph.cache.reader import open_cache
-from stipgraph.cache.writer import VideoSource, output_errors, write_cache
+from stipgraph.cache.writer import VideoSource, check_cache_out, output_errors, write_cache
 from stipgraph.errors import InputError
 from stipgraph.io import canonical_json
 
@@ -115,8 +115,9 @@ def merge_caches(inputs: Sequence[str | Path], out: str | Path) -> Path:
     out = Path(out)
     if not paths:
         raise InputError("no shard caches to merge")
-    if out.suffix == ".parquet" or out.is_dir():
-        raise InputError("the output must be an HDF5 file path such as cache.h5 (its index goes beside it)", out)
+    check_cache_out(out)
+    if out.parent.exists() and not out.parent.is_dir():
+        raise InputError("is not a folder, so the cache cannot be written in it", out.parent)
     for path in paths:
         if path.resolve() == out.resolve():
             raise InputError("the merged cache cannot overwrite one of its shards", out)
@@ -133,8 +134,6 @@ def merge_caches(inputs: Sequence[str | Path], out: str | Path) -> Path:
         fps = float(handle[f"videos/{next(iter(owners))}"].attrs["fps"])  # the first video's, as extraction does
     attributes = {name: shards[0][0][name] for name in SHARED_ATTRIBUTES}
     attributes.update(fps=fps, shard=canonical_json(None))
-    if out.parent.exists() and not out.parent.is_dir():
-        raise InputError("is not a folder, so the cache cannot be written in it", out.parent)
     with output_errors(out.parent):
         out.parent.mkdir(parents=True, exist_ok=True)
     with extraction_lock(lock_path(out)):

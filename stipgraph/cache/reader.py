@@ -10,6 +10,8 @@ import h5py
 import numpy as np
 
 from stipgraph.cache.check import (
+    cache_file_problem,
+    index_file_problem,
     index_problems,
     read_checked,
     read_digests,
@@ -55,12 +57,14 @@ class FeatureCache:
             raise InputError(f"verify must be one of {list(VERIFY_MODES)}, not {verify!r}")
         self.path = Path(path)
         self.index_file = index_path(self.path)
-        if not self.path.exists():
-            raise InputError("feature cache does not exist (run `stipgraph features` first)", self.path)
+        problem = cache_file_problem(self.path)
+        if problem is not None:
+            raise problem
         if not h5py.is_hdf5(self.path):
             raise InputError("not an HDF5 file", self.path)
-        if not self.index_file.exists():
-            raise InputError("the cache's Parquet index is missing beside it", self.index_file)
+        problem = index_file_problem(self.index_file)
+        if problem is not None:
+            raise problem
         try:
             self._h5 = h5py.File(self.path, "r")
         except OSError as error:

@@ -97,6 +97,24 @@ def output_errors(path: Path) -> Iterator[None]:
         raise write_error(error, path) from None
 
 
+CACHE_SUFFIX = ".h5"
+"""What the path of a cache ends in; its index is the same path ending in `.parquet` instead."""
+
+
+def check_cache_out(out: str | Path) -> Path:
+    """Refuse a cache path that is not `X.h5`: `X.txt` or `X.H5` would put its index at `X.parquet`,
+    where it would replace the index of an existing `X.h5`."""
+    out = Path(out)
+    if out.is_dir():
+        raise InputError("is a directory; the output must be an HDF5 file path such as cache.h5 "
+                         "(its index goes beside it)", out)
+    if out.suffix != CACHE_SUFFIX:
+        index, twin = index_path(out).name, out.with_suffix(CACHE_SUFFIX).name
+        raise InputError(f"the output must be an HDF5 file path ending in {CACHE_SUFFIX}: its index would go to "
+                         f"{index}, the index of {twin} where there is one", out)
+    return out
+
+
 def parts_dir(out: Path) -> Path:
     """`X.h5.parts/`: one finished part file per video while an extraction is unfinished."""
     return Path(f"{out}.parts")
@@ -318,9 +336,9 @@ def write_cache(
     copied after its `sha256` is checked; then the index, the counts, `index_sha256`,
     `attributes_sha256` and `complete = True`. Both files are written under `.tmp` names,
     fsynced and renamed (index first) only once complete; on failure the temp files are removed
-    and an existing cache at `out` is untouched.
+    and an existing cache at `out` is untouched. An `out` that is not `X.h5` is refused first.
     """
-    out = Path(out)
+    out = check_cache_out(out)
     index_file = index_path(out)
     h5_tmp, index_tmp = temporary_path(out), temporary_path(index_file)
     video_ids = sorted(video_ids)

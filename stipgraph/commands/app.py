@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from stipgraph.commands.common import guarded
+from stipgraph.commands.common import check_outputs, guarded
 from stipgraph.errors import InputError
 
 
@@ -40,6 +40,7 @@ def predict(checkpoint: Path, out: Path, dataset: str | None, root: Path | None,
     """Render a video with every annotated pedestrian's forecast: box colour = crossing probability at the
     end of the horizon (green 0, red 1), bar = the K-frame forecast; same frame count and size as the
     source, or a blank canvas where the dataset has no video."""
+    check_outputs(files=[out])
     from stipgraph import render
 
     if annotations is not None:
@@ -69,6 +70,7 @@ def predict(checkpoint: Path, out: Path, dataset: str | None, root: Path | None,
 def export_command(checkpoint: Path, format_: str, out: Path, stride: int) -> None:
     """Export the online step of a graph or concat run: one frame of P pedestrians and their recurrent
     states in, K future crossing logits and the next states out."""
+    check_outputs(files=[out])
     from stipgraph.export import export
 
     result = export(checkpoint, format_, out, stride=stride)

@@ -1,15 +1,18 @@
-"""What every command shares: bad input as one line on stderr and exit code 2, and eval results as lines."""
+"""What every command shares: bad input as one line on stderr and exit code 2, output paths checked before
+any work, and eval results as lines."""
 
 from __future__ import annotations
 
 import functools
 import sys
 import traceback
-from typing import Any, Callable
+from pathlib import Path
+from typing import Any, Callable, Iterable
 
 import click
 
 from stipgraph.errors import InputError
+from stipgraph.io import check_output_file, check_output_folder
 
 METRIC_ORDER = (
     "accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece", "ece_calibrated",
@@ -40,6 +43,17 @@ def guarded(command: Callable[..., Any]) -> Callable[..., Any]:
             _fail("interrupted; rerun the same command (train: with --resume) to continue", debug)
 
     return wrapper
+
+
+def check_outputs(files: Iterable[str | Path | None] = (), folders: Iterable[str | Path | None] = ()) -> None:
+    """Refuse, before a command works, output files and folders (None: not given) it could not write, so
+    a long run never ends on an error about its output; one InputError naming the path given."""
+    for path in files:
+        if path is not None:
+            check_output_file(path)
+    for path in folders:
+        if path is not None:
+            check_output_folder(path)
 
 
 def format_metrics(result: dict[str, Any]) -> str:

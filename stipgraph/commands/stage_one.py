@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from stipgraph.commands.common import guarded
+from stipgraph.commands.common import check_outputs, guarded
 from stipgraph.errors import InputError
 
 
@@ -84,9 +84,11 @@ def features(
     ResNet-18s; options marked [visual] apply to it alone. Options that change the features
     are part of the cache's configuration, so resuming with other ones is refused.
     """
+    from stipgraph.cache.writer import check_cache_out
     from stipgraph.extract.config import FeaturesConfig, parse_shard
     from stipgraph.extract.run import run_features
 
+    check_outputs(files=[check_cache_out(out)])
     if (root is None) == (not sample):
         raise InputError("give either --root DIR (a dataset root) or --sample (bundled or synthetic data), not both"
                          if sample else "missing --root DIR (a dataset root); or pass --sample to use bundled "
@@ -144,6 +146,7 @@ def pretrain(no_progress: bool, **options: Any) -> None:
     """
     from stipgraph.extract.pretrain import PretrainConfig, run_pretrain
 
+    check_outputs(folders=[options["out"]])
     path = run_pretrain(PretrainConfig(progress=not no_progress, **options))
     click.echo(f"wrote {path}")
 
@@ -169,7 +172,9 @@ def check_cache_command(cache: Path) -> None:
 def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
     """Join the caches of `features --shard i/n` runs into one cache."""
     from stipgraph.cache.merge import merge_caches
+    from stipgraph.cache.writer import check_cache_out
 
+    check_outputs(files=[check_cache_out(out)])
     path = merge_caches(list(shards), out)
     click.echo(f"merged {len(shards)} shards into {path}")
 
@@ -193,6 +198,7 @@ def synth(dataset_format: str, out: Path, videos: int, frames: int | None, seed:
     """
     from stipgraph.datasets.synth import generate
 
+    check_outputs(folders=[out])
     root = generate(dataset_format, out, videos=videos, seed=seed, frames=frames,
                     write_videos=not no_video, overwrite=overwrite)
     click.echo(f"wrote a synthetic {dataset_format} dataset to {root}")

@@ -7,7 +7,7 @@ from typing import Any, Callable
 
 import click
 
-from stipgraph.commands.common import format_metrics, guarded
+from stipgraph.commands.common import check_outputs, format_metrics, guarded
 from stipgraph.graphmodel.registry import help_text
 
 
@@ -26,7 +26,8 @@ def _settings_options(command: Callable[..., Any]) -> Callable[..., Any]:
                      help="Future frames K to predict (paper protocol, location)."),
         click.option("--stride", "stride_frames", type=click.IntRange(1), default=10, show_default=True,
                      help="Window stride in frames (paper protocol, location)."),
-        click.option("--epochs", type=click.IntRange(1), default=None, help="Training epochs [default: 15]."),
+        click.option("--epochs", type=click.IntRange(1), default=None,
+                     help="Training epochs [default: the recipe's (the graph model, paper protocol: 8), else 15]."),
         click.option("--seed", type=int, default=0, show_default=True),
         click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-3]."),
         click.option("--patience", type=click.IntRange(0), default=None,
@@ -85,8 +86,23 @@ TRAIN_FLAGS = {"protocol": "--protocol", "subset": "--subset", "obs_frames": "--
                "stride_frames": "--stride", "graph_layers": "--graph-layers", "adjacency_norm": "--adjacency-norm",
                "features": "--features", "trapezoid": "--trapezoid", "batch_size": "--batch-size",
                "resident_mb": "--resident-mb", "patience": "--patience", "lr_schedule": "--lr-schedule",
-               "init": "--init", "lr": "--lr", "epochs": "--epochs"}
-"""Option names -> their flags, for one-line errors about an option a model does not have."""
+               "init": "--init", "lr": "--lr", "epochs": "--epochs", "seed": "--seed",
+               "train_splits": "--train-splits"}
+"""Option names -> their flags, for one-line errors about an option a model does not have or is given twice."""
+
+
+def _flags() -> dict[str, str]:
+    """The current command's option names -> their flags (horizon_frames -> --horizon), for one-line errors."""
+    return {param.name: param.opts[0] for param in click.get_current_context().command.params if param.opts}
+
+
+def _without_defaults_set(options: dict[str, Any], overrides: tuple[str, ...]) -> dict[str, Any]:
+    """`options` less those left at their default that a `--set` item gives, so `--set seed=3` without `--seed`
+    takes 3 rather than being refused as given twice."""
+    context = click.get_current_context()
+    named = {item.partition("=")[0].strip().replace("-", "_") for item in overrides}
+    return {name: value for name, value in options.items()
+            if name not in named or context.get_parameter_source(name) != click.core.ParameterSource.DEFAULT}
 
 
 @click.command()
@@ -101,6 +117,7 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
     -m stipgraph train ...` N processes train one model with DDP (gloo on the CPU, NCCL on GPUs);
     `--batch-size` stays the windows per step over all of them; rank 0 writes the run folder.
     """
+    check_outputs(folders=[options["out"]])
     from stipgraph.graphmodel import distributed
     from stipgraph.graphmodel import train as training
     from stipgraph.graphmodel.options import train_config, train_config_from_cv
@@ -111,10 +128,10 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
         context = click.get_current_context()
         given = sorted(name for name in context.params if name not in ("cache", "out", "seed", "from_cv", "resume")
                        and context.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE)
-        config = train_config_from_cv(from_cv, given, cache=options["cache"], out=options["out"],
+        config = train_config_from_cv(from_cv, given, _flags(), cache=options["cache"], out=options["out"],
                                       seed=options["seed"], resume=options.get("resume"))
     else:
-        config = train_config(overrides, TRAIN_FLAGS, **options)
+        config = train_config(overrides, TRAIN_FLAGS, **_without_defaults_set(options, overrides))
     result = training.run(config)
     if result.get("skipped"):  # a classical model under torchrun, on a rank other than 0
         click.echo(result["skipped"], err=True)
@@ -144,11 +161,13 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
     fold. Prints and writes the pooled out-of-fold metrics with video-bootstrap 95% intervals,
     the onset and already-crossing windows apart. Run again to resume after an interruption.
     """
+    check_outputs(files=[json_out], folders=[out or Path(json_out).with_suffix(".folds")])
     from stipgraph.graphmodel.cv import CVConfig, run_cv
     from stipgraph.graphmodel.options import train_config
 
-    config = CVConfig(train=train_config(overrides, TRAIN_FLAGS, out=out or Path(json_out).with_suffix(".folds"),
-                                         **options), json_out=json_out, out=out, folds=folds, repeats=repeats,
+    settings = train_config(overrides, TRAIN_FLAGS, out=out or Path(json_out).with_suffix(".folds"),
+                            **_without_defaults_set(options, overrides))
+    config = CVConfig(train=settings, json_out=json_out, out=out, folds=folds, repeats=repeats,
                       fold_seed=fold_seed, bootstrap=bootstrap, progress=not no_progress)
     result = run_cv(config)
     summary = {**result["value"], "ci95": result["metrics"], "split": f"cv ({result['videos']} videos)",
@@ -172,6 +191,7 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
     its own, narrower than the two models' intervals side by side; where it holds zero, neither
     model is shown ahead.
     """
+    check_outputs(files=[json_out])
     from stipgraph.graphmodel import compare as comparison
     from stipgraph.io import write_json_atomic
 
@@ -201,6 +221,7 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""
+    check_outputs(files=[options.get("json_out"), options.get("reliability_out")])
     from stipgraph.graphmodel import evaluate as evaluation
     from stipgraph.graphmodel.config import EvalConfig
 
@@ -226,6 +247,7 @@ def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: in
     The members must be trained with the same protocol, subset, observed frames and stride on
     this cache; each weighs the same, so nothing is tuned on the split scored.
     """
+    check_outputs(files=[json_out])
     from stipgraph.graphmodel.ensemble import run_ensemble
 
     result = run_ensemble(cache, list(checkpoints), split=split, horizon=horizon, json_out=json_out)
@@ -243,6 +265,7 @@ def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: in
 @guarded
 def demo(out: Path, epochs: int | None) -> None:
     """Run the whole pipeline on the bundled JAAD annotations (default train and val videos)."""
+    check_outputs(folders=[out])
     from stipgraph.demo import run_demo
 
     for title, result in run_demo(out, epochs=epochs):

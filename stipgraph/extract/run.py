@@ -17,6 +17,7 @@ from stipgraph.cache.writer import (
     FeatureMode,
     VideoPart,
     assemble_cache,
+    check_cache_out,
     open_parts,
     output_errors,
     part_fps,
@@ -110,6 +111,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
     """
     if cfg.max_objects < 0:
         raise InputError(f"max_objects must be >= 0, not {cfg.max_objects}")
+    check_cache_out(cfg.out)
     shard = None if cfg.shard is None else check_shard(cfg.shard)
     reader = get_reader(cfg.dataset)
     mode = feature_mode(cfg)

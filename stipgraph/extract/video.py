@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,6 +11,21 @@ import cv2
 import numpy as np
 
 from stipgraph.errors import InputError
+
+FFMPEG_LOG_LEVEL = "OPENCV_FFMPEG_LOGLEVEL"
+"""OpenCV's setting of the FFmpeg log level, read once, when its FFmpeg backend first opens a file (so it is set
+when this module is imported, before any clip is opened)."""
+AV_LOG_QUIET = -8
+
+
+def quiet_decoder() -> None:
+    """Keep FFmpeg's own log ("moov atom not found", "header damaged") off stderr, so a bad clip gives our
+    one error line alone; a level the user set, or OpenCV's FFmpeg debug switch, is left as it is."""
+    if "OPENCV_FFMPEG_DEBUG" not in os.environ:
+        os.environ.setdefault(FFMPEG_LOG_LEVEL, str(AV_LOG_QUIET))
+
+
+quiet_decoder()
 
 
 @dataclass(frozen=True)

@@ -11,13 +11,15 @@ zero is no difference shown.
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from stipgraph.errors import InputError
+from stipgraph.errors import InputError, reason
 from stipgraph.graphmodel.bootstrap import DRAWS, combine, differences, metric_replicates, summarise
 from stipgraph.graphmodel.cv import POOLED_FILE
 
@@ -33,6 +35,26 @@ class Pooled:
     videos: np.ndarray
     onset: np.ndarray
     value: dict[str, Any]
+
+
+POOLED_ARRAYS = ("window_video", "window_track", "window_start", "labels", "prob", "videos", "onset")
+"""The arrays of a pooled.npz that a comparison reads."""
+NPZ_ERRORS = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error)
+"""What numpy raises on a damaged .npz: a cut or foreign archive, a member cut short, an array missing."""
+
+
+def read_pooled(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a cross-validation's pooled.npz, read whole; a damaged or foreign file is one
+    InputError naming it (rerunning the cross-validation writes it again)."""
+    rerun = "run the cross-validation's command again (finished folds are only rescored) to rewrite it"
+    if not zipfile.is_zipfile(path):
+        raise InputError(f"damaged: not an .npz archive (cut short, or another kind of file); {rerun}", path=path)
+    try:
+        with np.load(path) as data:
+            return {name: np.asarray(data[name]) for name in POOLED_ARRAYS}
+    except NPZ_ERRORS as error:
+        raise InputError(f"damaged or not a {POOLED_FILE} of `stipgraph cv` ({reason(error)}); {rerun}",
+                         path=path) from None
 
 
 def load_pooled(json_path: Path) -> Pooled:
@@ -52,14 +74,14 @@ def load_pooled(json_path: Path) -> Pooled:
     if path is None:
         raise InputError(f"no {POOLED_FILE} beside this cross-validation; run its `stipgraph cv` command again "
                          "(finished folds are only rescored) to write it", path=json_path)
-    with np.load(path) as data:
-        keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
-                        data["window_start"].astype(int).tolist()))
-        if len(keys) != result.get("windows"):
-            raise InputError(f"{path} holds {len(keys)} windows where the cross-validation scored "
-                             f"{result.get('windows')}: it belongs to another one", path=json_path)
-        return Pooled(name=json_path.stem, keys=keys, labels=data["labels"], prob=data["prob"],
-                      videos=data["videos"], onset=data["onset"], value=result["value"])
+    data = read_pooled(path)
+    keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
+                    data["window_start"].astype(int).tolist()))
+    if len(keys) != result.get("windows"):
+        raise InputError(f"{path} holds {len(keys)} windows where the cross-validation scored "
+                         f"{result.get('windows')}: it belongs to another one", path=json_path)
+    return Pooled(name=json_path.stem, keys=keys, labels=data["labels"], prob=data["prob"],
+                  videos=data["videos"], onset=data["onset"], value=result["value"])
 
 
 def _point_differences(first: dict[str, Any], second: dict[str, Any]) -> dict[str, Any]:

@@ -62,6 +62,47 @@ def check_choice(name: str, value: Any, choices: tuple) -> None:
         raise ValueError(f"{name} must be one of {choices}, not {value!r}")
 
 
+def check_positive(name: str, value: Any) -> None:
+    """ValueError naming `name` unless `value` is a whole number >= 1 (a size, a count of epochs or threads)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive whole number, not {value!r}")
+
+
+def check_device(device: Any) -> None:
+    """ValueError unless `device` is cpu, or cuda / cuda:N with that GPU present, so a run fails before it writes."""
+    import torch
+
+    try:
+        parsed = torch.device(device) if isinstance(device, str) else None
+    except (RuntimeError, TypeError, ValueError):
+        parsed = None
+    if parsed is None or parsed.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be cpu, cuda or cuda:N, not {device!r}")
+    if parsed.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device}: CUDA is not available here (no usable GPU or driver); use device=cpu")
+    if parsed.type == "cuda" and parsed.index is not None and parsed.index >= torch.cuda.device_count():
+        raise ValueError(f"device {device}: this machine has {torch.cuda.device_count()} GPU(s), "
+                         f"cuda:0..cuda:{torch.cuda.device_count() - 1}")
+
+
+def split_names(splits: Any) -> tuple[str, ...]:
+    """Split names as a tuple of strings: comma-separated text ("train,val") is split at its commas, not into
+    characters."""
+    if isinstance(splits, str):
+        return tuple(part.strip() for part in splits.split(","))
+    return tuple(str(name) for name in splits)
+
+
+def _relative_weights(aux_weights: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    """`aux_weights` as a dict (None: empty); ValueError saying what the setting expects when it is none."""
+    if aux_weights is None:
+        return {}
+    if not isinstance(aux_weights, dict):
+        raise ValueError(f"aux_weights must be a JSON object of relative weights by auxiliary name, e.g. "
+                         f"{{\"{names[0]}\": 2}} (names: {', '.join(names)}), not {aux_weights!r}")
+    return dict(aux_weights)
+
+
 def aux_loss_weights(aux_weight: float, aux_weights: dict[str, float] | None,
                      names: tuple[str, ...] = AUX_NAMES) -> tuple[float, ...]:
     """Per-name weights of the auxiliary losses, aligned with `names`, summing to `aux_weight`.
@@ -69,13 +110,14 @@ def aux_loss_weights(aux_weight: float, aux_weights: dict[str, float] | None,
     `aux_weights` holds relative weights by name (a missing name counts 1, None means all
     equal); the total stays `aux_weight`, so that stays the one knob of the auxiliary terms.
     """
-    relative = dict(aux_weights or {})
+    relative = _relative_weights(aux_weights, names)
     unknown = sorted(set(relative) - set(names))
     if unknown:
-        raise ValueError(f"unknown auxiliary names {unknown}; expected some of {list(names)}")
-    values = [float(relative.get(name, 1.0)) for name in names]
-    if any(v < 0 for v in values):
-        raise ValueError("auxiliary weights must be >= 0")
+        raise ValueError(f"aux_weights: unknown auxiliary names {unknown}; expected some of {list(names)}")
+    values = [relative.get(name, 1.0) for name in names]
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 for v in values):
+        raise ValueError(f"aux_weights must give each name a number >= 0, not {relative}")
+    values = [float(v) for v in values]
     total = sum(values)
     return tuple(0.0 for _ in values) if total == 0 else tuple(aux_weight * v / total for v in values)
 
@@ -134,9 +176,12 @@ class TrainConfig:
                             ("stride_frames", self.stride_frames), ("epochs", self.epochs),
                             ("train_stride_frames", self.stride_frames if self.train_stride_frames is None
                              else self.train_stride_frames),
-                            ("batch_size", self.batch_size)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive whole number, not {value!r}")
+                            ("batch_size", self.batch_size), ("num_threads", self.num_threads)):
+            check_positive(name, value)
+        grad_clip = self.grad_clip
+        if isinstance(grad_clip, bool) or not isinstance(grad_clip, (int, float)) or not grad_clip >= 0:
+            raise ValueError(f"grad_clip must be a number >= 0 (0: no clipping), not {grad_clip!r}")
+        check_device(self.device)
         patience = self.patience
         if isinstance(patience, bool) or not isinstance(patience, int) or patience < 0:
             raise ValueError(f"patience must be a whole number of epochs >= 0 (0: no early stopping), not {patience!r}")
@@ -147,7 +192,7 @@ class TrainConfig:
             raise ValueError(f"min_lr must be in 0..lr ({self.lr}), not {self.min_lr!r}")
         if self.resident_mb < 0:
             raise ValueError(f"resident_mb must be >= 0 (0: no limit), not {self.resident_mb}")
-        splits = tuple(self.train_splits)
+        splits = split_names(self.train_splits)
         if not splits or len(set(splits)) != len(splits) or not set(splits) <= set(LABELLED_SPLITS) \
                 or "train" not in splits:
             raise ValueError(f"train_splits must be train or train,val, not {','.join(map(str, splits))!r}")

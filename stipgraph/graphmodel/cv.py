@@ -7,14 +7,18 @@ by the fold seed; every fold must hold both classes). A fold's model trains on t
 with nothing selected on the held-out fold: a fixed number of epochs, the last kept (`train_splits`
 train and val, no early stopping, no val calibration). Repeats reshuffle the folds with other seeds. A
 finished fold leaves its predictions in `<out>/r<repeat>_f<fold>/oof.npz`; a killed cv, run again with the
-same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next. The
-pooled scored arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.compare`).
+same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next; one with
+other options is refused once a fold is finished, and replaces the folder while none is. The settings are
+checked (the model config built as each fold builds it) before anything is written. The pooled scored
+arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.compare`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import re
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -31,6 +35,7 @@ from stipgraph.graphmodel import distributed, rundir, train
 from stipgraph.graphmodel.bootstrap import DRAWS, combine, metric_replicates, summarise
 from stipgraph.graphmodel.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
 from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
+from stipgraph.graphmodel.models.config import architecture_config
 from stipgraph.io import canonical_json, write_atomic, write_json_atomic
 
 CV_CONFIG_FILE = "cv_config.json"
@@ -39,6 +44,8 @@ POOLED_FILE = "pooled.npz"
 """In the fold folder, what every window was scored on: its key, labels, each repeat's probabilities,
 video and onset flag (what `stipgraph compare` pairs two cross-validations on)."""
 FORMAT = 1
+FOLD_FOLDER = re.compile(r"r\d+_f\d+")
+"""The name of a fold's folder under the cv's: `r<repeat>_f<fold>`."""
 
 
 @dataclass
@@ -82,6 +89,8 @@ def _identity(cfg: CVConfig, train_cfg: TrainConfig) -> dict[str, Any]:
 
 
 def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
+    """The fold folder of `identity`: resumed when its record matches; a cv with other options is refused
+    once it finished a fold, and replaced (its unfinished fold runs removed) while it has none."""
     folder = cfg.folder
     record = folder / CV_CONFIG_FILE
     if record.is_file():
@@ -89,12 +98,30 @@ def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
             stored = json.loads(record.read_text())
         except (OSError, ValueError) as error:
             raise InputError(f"unreadable cv record ({error}); remove the folder to start over", record) from None
-        if canonical_json(stored) != canonical_json(identity):
+        if canonical_json(stored) == canonical_json(identity):
+            return folder
+        if _fold_folders(folder, finished=True):
             raise InputError("holds folds of a cross-validation with other options; rerun with the same ones to "
                              "resume it, or give another --out (or --json)", folder)
-    else:
-        write_json_atomic(record, identity)
+        for unfinished in _fold_folders(folder, finished=False):
+            shutil.rmtree(unfinished)
+        (folder / POOLED_FILE).unlink(missing_ok=True)
+    write_json_atomic(record, identity)
     return folder
+
+
+def _fold_folders(folder: Path, finished: bool) -> list[Path]:
+    """The fold folders (r<repeat>_f<fold>) under `folder` that hold predictions (`finished`), or all of them."""
+    folds = [path for path in folder.glob("r*_f*") if path.is_dir() and FOLD_FOLDER.fullmatch(path.name)]
+    return [path for path in folds if (path / OOF_FILE).is_file()] if finished else folds
+
+
+def _check_model_settings(spec: Any, train_cfg: TrainConfig, facts: dict[str, Any]) -> None:
+    """Build the model config every fold builds, so a bad setting is refused (InputError) before the cv writes."""
+    try:
+        architecture_config(spec.config, spec.name, train_cfg.architecture, facts, train_cfg.horizon_frames)
+    except (TypeError, ValueError) as error:
+        raise InputError(str(error)) from None
 
 
 def _save_oof(path: Path, held_out: list[str], keys: list[tuple[str, str, int]], outputs: dict[str, np.ndarray],
@@ -143,6 +170,7 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
     with open_cache(train_cfg.cache) as cache:
         identity_of_cache = cache.identity()
         everything = task.sample_set(cache, LABELLED_SPLITS, train_cfg)
+        _check_model_settings(spec, train_cfg, task.facts(train_cfg, everything, cache))
         labelled_videos = sorted({row["video"] for row in cache.rows(LABELLED_SPLITS)})
     videos = np.array([w.video for w in everything.windows])
     labels = np.array([int(w.label) for w in everything.windows])

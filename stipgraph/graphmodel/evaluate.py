@@ -39,8 +39,8 @@ def check_cache_identity(cache, run: rundir.LoadedRun, path: Path) -> None:
     found = cache.identity()
     for key, expected in (run.config.get("cache") or {}).items():
         if found.get(key) != expected:
-            raise InputError(f"cache {key} is {found.get(key)!r} but the checkpoint was trained on {expected!r} "
-                             f"({rundir.CONFIG_FILE}, {run.weights_file.name})", path=path)
+            raise InputError(f"cache {key} is {found.get(key)!r} but the run {run.run_dir} was trained on "
+                             f"{expected!r}", path=path)
 
 
 def current_calibration(run: rundir.LoadedRun) -> dict[str, Any] | None:

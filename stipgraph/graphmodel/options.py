@@ -36,10 +36,34 @@ def _default(field: dataclasses.Field) -> Any:
     return None
 
 
+def _annotation(field: dataclasses.Field) -> str:
+    """A field's type as written (a string under `from __future__ import annotations`), e.g. "Path | None"."""
+    return field.type if isinstance(field.type, str) else getattr(field.type, "__name__", str(field.type))
+
+
+def _parse_tuple(text: str, element: type) -> tuple:
+    """Comma-separated text (or a JSON list) -> a tuple of `element`s: "train,val" is ("train", "val"), never
+    its characters."""
+    if text.strip().startswith("["):
+        value = json.loads(text)
+        if not isinstance(value, list):
+            raise ValueError(f"expected a JSON list or comma-separated values, not {text!r}")
+        return tuple(value)
+    parts = [part.strip() for part in text.split(",")]
+    if not all(parts):
+        raise ValueError(f"expected comma-separated values with none empty, not {text!r}")
+    try:
+        return tuple(element(part) for part in parts)
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers, not {text!r}") from None
+
+
 def parse_value(item: str, field: dataclasses.Field, text: str) -> Any:
-    """A `--set` VALUE parsed as its field's default type (booleans: true/false; dicts, tuples and
-    None-default fields: JSON, or the text itself)."""
+    """A `--set` VALUE parsed as its field's type (booleans: true/false; tuples: comma-separated or a JSON
+    list; paths: the text; dicts and other None-default fields: JSON, or the text itself; null: None where
+    the field may be None)."""
     default = _default(field)
+    kind = _annotation(field)
     try:
         if isinstance(default, bool):
             if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
@@ -47,16 +71,23 @@ def parse_value(item: str, field: dataclasses.Field, text: str) -> Any:
             return text.lower() in ("true", "1", "yes")
         if isinstance(default, (int, float, str)):
             return type(default)(text)
+        if text.strip().lower() in ("null", "none") and "None" in kind:
+            return None
+        if kind.startswith("tuple"):
+            return _parse_tuple(text, float if kind.startswith("tuple[float") else str)
+        if kind.startswith("Path"):
+            return Path(text)
         if text[:1] in "{[0123456789-" or text in ("null", "true", "false"):
-            value = json.loads(text)
-            return tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+            return json.loads(text)
         return text
     except ValueError as error:
         raise InputError(f"--set {item!r}: {error}") from None
 
 
-def parse_overrides(items: Sequence[str], model: str, given: set[str]) -> dict[str, Any]:
-    """`--set NAME=VALUE` items -> option values, NAME a training setting or a setting of `model`."""
+def parse_overrides(items: Sequence[str], model: str, given: set[str],
+                    flags: dict[str, str] | None = None) -> dict[str, Any]:
+    """`--set NAME=VALUE` items -> option values, NAME a training setting or a setting of `model`; a NAME
+    also in `given` (an option's value; `flags` names its flag) or in two items is refused."""
     training, architecture = _fields(registry.get(model))
     fields = {**{n: f for n, f in training.items() if n not in NOT_SETTABLE}, **architecture}
     parsed: dict[str, Any] = {}
@@ -66,8 +97,11 @@ def parse_overrides(items: Sequence[str], model: str, given: set[str]) -> dict[s
         if not sep or name not in fields:
             raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {sorted(fields)} "
                              f"(the settings of --model {model})")
-        if name in given or name in parsed:
-            raise InputError(f"--set {item!r}: {name} is given twice")
+        if name in given:
+            flag = (flags or {}).get(name, "an option")
+            raise InputError(f"--set {item!r}: {name} is given twice, by {flag} and by --set; give it once")
+        if name in parsed:
+            raise InputError(f"--set {item!r}: {name} is given twice, by two --set items; give it once")
         parsed[name] = parse_value(item, fields[name], text)
     return parsed
 
@@ -83,7 +117,7 @@ def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = N
     model = options.setdefault("model", "graph")
     spec = registry.get(model)
     training, architecture_fields = _fields(spec)
-    options.update(parse_overrides(overrides, model, set(options)))
+    options.update(parse_overrides(overrides, model, set(options), flags))
     protocol = (options.get("protocol") or _default(training["protocol"])) if "protocol" in training else None
     given = {**(options.get("architecture") or {}), **options}
     try:
@@ -121,12 +155,16 @@ def read_cv(path: Path) -> dict[str, Any]:
     return result
 
 
-def train_config_from_cv(path: Path, given: Sequence[str] = (), **runtime: Any) -> TrainConfig:
+def train_config_from_cv(path: Path, given: Sequence[str] = (), flags: dict[str, str] | None = None,
+                         **runtime: Any) -> TrainConfig:
     """The final run of a cross-validation: the cv's model and settings, fitted on train and val, its
-    temperature kept (`from_cv`); only `runtime` (cache, out, seed, resume) may be given beside it."""
+    temperature kept (`from_cv`); only `runtime` (cache, out, seed, resume) may be given beside it. `given`
+    names the other options given, refused by their flags (`flags`: name -> flag, e.g. horizon_frames ->
+    --horizon)."""
     if given:
-        flags = ", ".join("--set" if name == "overrides" else "--" + name.replace("_", "-") for name in given)
-        raise InputError(f"--from-cv takes every setting from {path}; drop {flags} (or cross-validate with them)")
+        named = {"overrides": "--set", **(flags or {})}
+        listed = ", ".join(named.get(name, "--" + name.replace("_", "-")) for name in given)
+        raise InputError(f"--from-cv takes every setting from {path}; drop {listed} (or cross-validate with them)")
     result = read_cv(path)
     spec = registry.get(result["model"])
     settings = {**result["train"], **{k: v for k, v in runtime.items() if v is not None}}

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pickle
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -17,8 +19,9 @@ import torch
 
 from stipgraph.errors import InputError, reason
 from stipgraph.graphmodel import engine, registry
-from stipgraph.graphmodel.calibrate import logits_from_probabilities
+from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, logits_from_probabilities
 from stipgraph.graphmodel.models import classical
+from stipgraph.graphmodel.runlog import LOG_FILE, METRICS_FILE, TENSORBOARD_DIR
 from stipgraph.io import atomic_path, sha256_file, write_atomic
 
 CONFIG_FILE = "config.json"
@@ -27,6 +30,9 @@ CHECKPOINT_FILE = "model.pt"
 ESTIMATOR_FILE = "model.skops"
 """The fitted estimators of a classical run: `{"config", "fitted"}` in skops' format."""
 LAST_FILE = "last.pt"
+RUN_FILES = (CONFIG_FILE, CHECKPOINT_FILE, ESTIMATOR_FILE, LAST_FILE, CALIBRATION_FILE, METRICS_FILE, LOG_FILE,
+             TENSORBOARD_DIR)
+"""What training writes in a run folder (a fresh run sets an earlier run's aside until it finishes: run_replace)."""
 PICKLE_FILES = ("model.joblib", "model.pkl", "model.pickle")
 """Estimator files of older versions (pickles, which can carry code): refused, never loaded."""
 TRUSTED_ESTIMATOR_TYPES = ("sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor",)
@@ -62,7 +68,10 @@ def read_run_config(config_path: Path) -> dict[str, Any]:
     for key in ("model", "cache"):
         if key not in run_config:
             raise InputError(f"run config lacks {key!r}", path=config_path)
-    registry.get(run_config["train"].get("model"))
+    try:
+        registry.get(run_config["train"].get("model"))
+    except InputError as error:
+        raise InputError(error.detail, path=config_path) from None
     return run_config
 
 
@@ -101,15 +110,33 @@ def read_checkpoint(run_dir: Path, run_config: dict[str, Any]) -> tuple[dict, Pa
     model_path = run_dir / CHECKPOINT_FILE
     if not model_path.is_file():
         raise InputError("missing; is this a run directory written by `stipgraph train`?", path=model_path)
-    try:
-        state = torch.load(model_path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many types for a corrupt or foreign file
-        raise InputError(f"not a readable checkpoint ({type(error).__name__}: {error})", path=model_path) from None
+    state = load_weights(model_path)
     if (not isinstance(state, dict) or not {"state_dict", "config", "epoch"} <= set(state)
             or not isinstance(state["config"], dict)):
         raise InputError("checkpoint lacks state_dict/config/epoch", path=model_path)
     _check_same_config(state["config"], run_config, run_dir, CHECKPOINT_FILE)
     return state, model_path
+
+
+def load_weights(path: Path) -> Any:
+    """torch.load of a weights file, tensors and plain containers only; a pickle of Python objects, a
+    TorchScript archive or a damaged file is one InputError line (never torch's advice to unpickle it)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's remark on TorchScript archives: the error below says it
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for a corrupt or foreign file
+        text = str(error)
+        if isinstance(error, pickle.UnpicklingError) and "can still be loaded" in text:
+            problem = ("holds pickled Python objects, not only weights; stipgraph never unpickles them (they can run "
+                       "code): train the run again")
+        elif "TorchScript" in text:
+            problem = "is a TorchScript archive (what `stipgraph export` writes), not a run's weights"
+        elif isinstance(error, pickle.UnpicklingError):
+            problem = "not a readable checkpoint (damaged, or not a torch file)"
+        else:
+            problem = f"not a readable checkpoint ({type(error).__name__}: {reason(error)})"
+        raise InputError(problem, path=path) from None
 
 
 def _check_same_config(stored: dict[str, Any], run_config: dict[str, Any], run_dir: Path, name: str) -> None:

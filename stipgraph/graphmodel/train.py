@@ -45,7 +45,8 @@ from stipgraph.graphmodel.models import classical
 from stipgraph.graphmodel.models.config import architecture_config
 from stipgraph.graphmodel.models.summary import SUMMARY_DIM, window_summary
 from stipgraph.graphmodel.options import read_cv
-from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE
+from stipgraph.graphmodel.run_replace import replacing, waiting
+from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE, RUN_FILES
 from stipgraph.graphmodel.runlog import (
     LOG_FILE,
     METRICS_FILE,
@@ -90,7 +91,7 @@ def resolve(cfg: TrainConfig) -> tuple[registry.ModelSpec, TrainConfig]:
                          f"not a {type(cfg).__name__}")
     try:
         return spec, cfg.resolved()
-    except ValueError as error:
+    except (TypeError, ValueError) as error:
         raise InputError(str(error)) from None
 
 
@@ -132,14 +133,18 @@ def run_config_of(cfg: TrainConfig, model_cfg: Any, data: Data) -> dict[str, Any
 
 def run(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or fit) the model of `cfg`; returns the run summary. `cfg.resume` continues from
-    RUN/last.pt (without a last.pt it starts afresh); a fresh start removes the previous run's files."""
+    RUN/last.pt (without a last.pt it starts afresh); a fresh start replaces the previous run's files
+    once it finishes, and puts them back if it fails."""
     spec, cfg = resolve(cfg)
+    out = Path(cfg.out)
     if not spec.neural:
         if not distributed.is_main_process():
             return {"run_dir": str(cfg.out), "skipped": f"rank {distributed.environment()[0]}: model {cfg.model} "
                                                          "is classical and is fitted on rank 0 alone"}
-        return _fit_classical(spec, cfg)
-    with distributed.session(cfg.device) as context:
+        with replacing(out, RUN_FILES, fresh=True):
+            return _fit_classical(spec, cfg)
+    fresh = not (cfg.resume and (out / LAST_FILE).is_file())
+    with distributed.session(cfg.device) as context, replacing(out, RUN_FILES, fresh, active=context.is_main):
         return _train_network(spec, cfg, context)
 
 
@@ -155,6 +160,8 @@ def _fit_classical(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
     model.skops for the kept model."""
     started = time.perf_counter()
     data = load_data(spec, cfg)
+    if cfg.from_cv is not None and data.val is None:
+        _check_cv_cache(cfg, data)
     model_cfg = _model_config(spec, cfg, data.facts)
     gate_set = None
     if model_cfg.gate_stride is not None:  # denser train windows for the switching recogniser
@@ -241,10 +248,7 @@ def _restore_rng(state: dict[str, Any]) -> np.random.Generator:
 
 
 def _load_last(path: Path) -> dict[str, Any]:
-    try:
-        last = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many types for a corrupt or foreign file
-        raise InputError(f"not a readable resume state ({type(error).__name__}: {error})", path=path) from None
+    last = rundir.load_weights(path)
     needed = {"format", "epoch", "config", "model", "optimiser", "scheduler", "rng", "history", "best",
               "epochs_since_best", "finished", "stopped_early"}
     if not isinstance(last, dict) or not needed <= set(last) or last["format"] != LAST_FORMAT:
@@ -272,13 +276,19 @@ def _initialise(model: torch.nn.Module, source: Path, log: RunLog) -> None:
     log(f"initialised {len(names)} tensors from {source}")
 
 
-def _calibration_from_cv(cfg: TrainConfig, data: Data, weights: Path, epoch: int | None) -> dict[str, Any]:
-    """calibration.json of a run trained on train and val: the temperature its cross-validation fitted
-    on out-of-fold predictions, tied to this run's weights."""
+def _check_cv_cache(cfg: TrainConfig, data: Data) -> dict[str, Any]:
+    """The `--from-cv` result, refused before any training when it ran on another cache than `cfg.cache`."""
     result = read_cv(cfg.from_cv)
     if result["cache"] != data.identity:
         raise InputError("this cross-validation ran on another cache (dataset, mode, encoder or config hash differ)",
                          path=cfg.from_cv)
+    return result
+
+
+def _calibration_from_cv(cfg: TrainConfig, data: Data, weights: Path, epoch: int | None) -> dict[str, Any]:
+    """calibration.json of a run trained on train and val: the temperature its cross-validation fitted
+    on out-of-fold predictions, tied to this run's weights."""
+    result = _check_cv_cache(cfg, data)
     record = dict(result["calibration"], fingerprint=sha256_file(weights), fingerprint_file=weights.name,
                   cv=str(cfg.from_cv), epoch=epoch)
     write_json_atomic(weights.parent / CALIBRATION_FILE, record)
@@ -329,6 +339,8 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
     load_seconds = time.perf_counter() - started
     if last is not None:
         _check_resumable(last, train_dict, data.identity, last_path)
+    if cfg.from_cv is not None and val_set is None:
+        context.from_main(lambda: _check_cv_cache(cfg, data))
 
     model_cfg = _model_config(spec, cfg, data.facts)
     model = rundir.build_network(spec, model_cfg).to(cfg.device)
@@ -440,6 +452,8 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
         where = f"epoch {epoch}, batch {problem.batch}" if problem.batch is not None else f"epoch {epoch}"
         kept = (f"kept {LAST_FILE} of epoch {epoch - 1} and {CHECKPOINT_FILE} of epoch {best['epoch']}"
                 if best is not None else "no epoch finished, nothing kept")
+        if last is None and main and waiting(out):
+            kept = "the run the folder held before is put back"
         message = (f"{problem.what} is {problem.value} at {where} (lr {cfg.lr}); training stopped, {kept}; "
                    "train again with a lower --lr")
         log(f"stopped: {message}")

@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from stipgraph.graphmodel.config import check_choice, config_from_dict, config_to_dict
+from stipgraph.graphmodel.config import check_choice, check_positive, config_from_dict, config_to_dict
 from stipgraph.protocols import AUX_NAMES
 
 GRAPH_TYPES = ("star", "fully_connected")
@@ -16,6 +16,8 @@ FEATURE_SETS = ("pedestrian_only", "with_context", "with_object_class")
 TEMPORAL_POOLS = ("mean", "last")
 FUTURE_HEADS = ("gru", "switching")
 ADJACENCY_NORMS = ("none", "row")
+SIZE_FIELDS = ("hidden_size", "edge_dim", "wide_hidden", "cnn_layers", "cnn_kernel", "horizon_frames")
+"""ModelConfig's sizes (units, layers, kernel frames, future steps): each a positive whole number, checked by name."""
 
 
 def settable_fields(config_class: type) -> tuple[str, ...]:
@@ -107,6 +109,8 @@ class ModelConfig:
     wide_observed: bool = False  # wide: its now shift also on every observed frame's logit (that frame's window)
 
     def __post_init__(self) -> None:
+        for name in SIZE_FIELDS:
+            check_positive(name, getattr(self, name))
         if not 0 <= self.graph_layers <= 8:
             raise ValueError(f"graph_layers must be in 0..8, not {self.graph_layers}")
         check_choice("graph_type", self.graph_type, GRAPH_TYPES)
@@ -130,14 +134,12 @@ class ModelConfig:
             raise ValueError("ego_motion and pedestrian_skip need model graph or concat")
         if self.wide and (self.model not in ("graph", "concat") or not self.temporal):
             raise ValueError("wide shifts the future head's logits: it needs model graph or concat with temporal on")
-        if self.wide_hidden < 1 or self.wide_weight_decay < 0 or self.wide_lr_scale <= 0:
-            raise ValueError("wide_hidden and wide_lr_scale must be positive, wide_weight_decay >= 0")
+        if self.wide_weight_decay < 0 or self.wide_lr_scale <= 0:
+            raise ValueError("wide_lr_scale must be positive, wide_weight_decay >= 0")
         for part, what in (("wide_start", "shifts the switching head's start logit in the wide path"),
                            ("wide_observed", "adds the wide path's now shift to the observed frames' logits")):
             if getattr(self, part) and not (self.wide and self.future_head == "switching"):
                 raise ValueError(f"{part} {what}: it needs wide and future_head switching")
-        if self.cnn_layers < 1 or self.cnn_kernel < 1:
-            raise ValueError("cnn_layers and cnn_kernel must be positive")
 
     DERIVED = ("pedestrian_dim", "context_dim", "object_dim", "spatial_dim", "model", "n_object_classes",
                "horizon_frames", "aux_names")
