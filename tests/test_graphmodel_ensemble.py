@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from click.testing import CliRunner
@@ -44,7 +45,8 @@ def test_ensemble_scores_the_mean_of_its_members(tiny_cache, runs, tmp_path):
         assert result[key] == pytest.approx(expected[key]), key
     assert result["members"] == [str(graph), str(boosted)] and result["horizon"] == 6
     alone = evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=graph, split="val", num_threads=1))
-    twice = run_ensemble(tiny_cache, [graph, graph], split="val", num_threads=1)
+    copy = shutil.copytree(graph, tmp_path / "graph_copy")  # the same weights in another run folder
+    twice = run_ensemble(tiny_cache, [graph, copy], split="val", num_threads=1)
     assert twice["auc"] == pytest.approx(alone["auc"]) and twice["accuracy_mean"] == pytest.approx(alone["accuracy_mean"])
     assert run_ensemble(tiny_cache, [graph, boosted], horizon=3, num_threads=1)["horizon"] == 3
 
@@ -53,10 +55,12 @@ def test_ensemble_scores_the_mean_of_its_members(tiny_cache, runs, tmp_path):
     ("protocol", "members differ in protocol"),
     ("single", "at least two --checkpoint"),
     ("horizon", "shortest member's horizon"),
+    ("twice", "the same run is given twice"),
 ])
 def test_bad_ensembles_are_one_clear_line(tiny_cache, runs, case, message):
     graph, boosted, bench = runs
-    args = {"protocol": [graph, bench], "single": [graph], "horizon": [graph, boosted]}[case]
+    args = {"protocol": [graph, bench], "single": [graph], "horizon": [graph, boosted],
+            "twice": [graph, boosted, graph / "model.pt"]}[case]
     options = ["ensemble", "--cache", str(tiny_cache)] + [part for run in args for part in ("--checkpoint", str(run))]
     if case == "horizon":
         options += ["--horizon", "7"]

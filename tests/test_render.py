@@ -89,6 +89,8 @@ def test_own_clip_and_blank_canvas(scene, tmp_path):
 
 def test_refusals_are_one_line(scene, tmp_path):
     root, video_id, run_dir = scene
+    other = synth.generate("jaad", tmp_path / "short", videos=1, seed=1, frames=12, width=WIDTH, height=HEIGHT)
+    short = jaad.video_path(other, jaad.list_videos(other)[0])  # a clip of another video, shorter than these boxes
     cases = [
         (("predict", "--dataset", "jaad", "--root", root, "--video", "video_9999", "--checkpoint", run_dir,
           "--out", tmp_path / "x.mp4"), "video_9999"),
@@ -98,6 +100,8 @@ def test_refusals_are_one_line(scene, tmp_path):
           "--out", tmp_path / "x.avi"), ".mp4"),
         (("predict", "--annotations", tmp_path / "none.xml", "--checkpoint", run_dir, "--out", tmp_path / "x.mp4"),
          "none.xml"),
+        (("predict", "--annotations", jaad.annotation_path(root, "annotations", video_id), "--clip", short,
+          "--checkpoint", run_dir, "--out", tmp_path / "x.mp4"), "the clip has 12 frames"),
     ]
     for args, needle in cases:
         result = invoke(*args)

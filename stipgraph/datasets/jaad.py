@@ -209,7 +209,10 @@ def _read_track(
     clipped = 0
     for box_index, box in enumerate(element.iter("box")):
         record = f"track {index} box {box_index}"
-        if box.get("outside", "0") == "1":
+        outside = box.get("outside", "0")
+        if outside not in ("0", "1"):
+            raise InputError(f"outside is {_show(outside)}, expected 0 or 1", path, record)
+        if outside == "1":
             continue
         frame = _int(box.get("frame"), path, record, "frame")
         record = f"track {_label(track_id) if track_id else index} frame {frame}"
@@ -381,6 +384,10 @@ def read_video(root: Path, video_id: str) -> Video:
     path = annotation_path(root, "annotations", video_id)
     tracks, n_frames, width, height, scene, clipped = _read_tracks(path)
     attributes = _read_attributes(root, video_id, n_frames)
+    unknown = sorted(set(attributes) - {track.track_id for track in tracks})
+    if unknown:
+        raise InputError(f"pedestrian id {_show(unknown[0])} is no track of {path}",
+                         annotation_path(root, "attributes", video_id), f"pedestrian {_label(unknown[0])}")
     for track in tracks:
         if track.kind == "beh":
             track.attributes = dict(attributes.get(track.track_id, {}))

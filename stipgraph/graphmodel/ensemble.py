@@ -35,6 +35,10 @@ def run_ensemble(cache: Path, checkpoints: Sequence[Path], split: str = "val", h
         raise InputError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     if len(checkpoints) < 2:
         raise InputError("an ensemble needs at least two --checkpoint runs")
+    folders = [rundir.run_paths(Path(c))[0].resolve() for c in checkpoints]
+    repeated = sorted({str(c) for c, f in zip(checkpoints, folders) if folders.count(f) > 1})
+    if repeated:
+        raise InputError(f"the same run is given twice ({', '.join(repeated)}); each member must be another run")
     torch.set_num_threads(max(1, num_threads))
     members = [rundir.load_run(Path(c), device, batch_size) for c in checkpoints]
     first = members[0]
