@@ -199,6 +199,8 @@ ANNT = Path("annotations/set01/video_0001_annt.xml")
     (">walking<", ">running<", "action value 'running'"),
     ('outside="0"', 'outside="maybe"', "outside is 'maybe'"),
     ("<size>60</size>", "<size>sixty</size>", "frame count is 'sixty'"),
+    ('xtl="100.00"', 'xtl="1_0_0"', "xtl is '1_0_0', not a number"),
+    (' frame="10"', ' frame="1_0"', "frame is '1_0', not a number"),
 ])
 def test_bad_annotation_xml_names_file_and_record(root, old, new, message):
     _replace(root / ANNT, old, new)
@@ -257,3 +259,31 @@ def test_traffic_light_with_every_box_clipped_away(root):
     lights = [o for o in video.objects if o.kind == "traffic_light"]
     assert lights and all(o.n_frames == 0 and o.behaviour["state"].shape == (0,) for o in lights)
     assert video.context["traffic_light"].sum() == 0 and video.clipped_boxes > 0
+
+
+OBD = Path("annotations_vehicle/set01/video_0001_obd.xml")
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ('<frame id="1" ', '<frame id="0" ', "frame 0: frame 0 occurs twice"),
+    ('OBD_speed="0.0" ', "", "frame 0: OBD_speed is missing"),
+    ('heading_angle="0.20" ', "", "frame 0: heading_angle is missing"),
+    ('OBD_speed="0.0"', 'OBD_speed="-40"', "frame 0: OBD_speed is '-40', outside 0..400"),
+    ('OBD_speed="0.0"', 'OBD_speed="90000"', "frame 0: OBD_speed is '90000', outside 0..400"),
+    ('latitude="0.30"', 'latitude="200"', "frame 0: latitude is '200', outside -90..90"),
+    ('longitude="0.40"', 'longitude="-181"', "frame 0: longitude is '-181', outside -180..180"),
+    ('accX="0.80"', 'accX="0_8"', "frame 0: accX is '0_8', not a number"),
+])
+def test_bad_obd_frames_name_file_and_frame(root, old, new, message):
+    _replace(root / OBD, old, new)
+    with pytest.raises(InputError, match=message) as error:
+        pie.read_video(root, "set01_video_0001")
+    assert str(root / OBD) in str(error.value)
+
+
+def test_obd_fields_other_than_speed_and_heading_may_be_absent(root):
+    _replace(root / OBD, 'GPS_speed="0.00" ', "", count=N)
+    _replace(root / OBD, 'gyroZ="1.30"', 'gyroZ="-1e6"')
+    video = pie.read_video(root, "set01_video_0001")
+    assert video.context["vehicle_known"].all() and video.context["gps_speed"].sum() == 0
+    assert video.context["gyro_z"][0] == pytest.approx(-1e6)

@@ -256,6 +256,8 @@ def _corrupt(root: Path, source: str, edit) -> None:
     (lambda d: d["frames"].update({"x9": []}), "frame key 'x9' is not an integer"),
     (lambda d: d["frames"]["8"].append(d["frames"]["8"][0]), "two boxes for frame 8"),
     (lambda d: d.pop("frames"), "no 'frames' object"),
+    (lambda d: d["frames"].update({"08": d["frames"]["8"]}), "frame 8: frame key '08' repeats frame 8"),
+    (lambda d: d["frames"].update({" 18": []}), "frame 18: frame key ' 18' repeats frame 18"),
 ])
 def test_bad_annotation_json_names_file_and_record(root, edit, message):
     _corrupt(root, "gt", edit)
@@ -330,3 +332,44 @@ def test_corrupt_npy_header_huge_frame_key_and_huge_mask(root):
     _corrupt(root, "gt", lambda d: d["frames"].update({"999999999": []}))
     with pytest.raises(InputError, match="outside 0..999999"):
         stip.read_video(root, SEQ, source="gt")
+
+
+@pytest.mark.parametrize("name, source, old, new, message", [
+    (f"new_{SEQ}_idx00.mkv.json", "gt", '{"frames": {', '{"frames": {"18": [], ', "frame 18: frame key '18' occurs twice"),
+    (f"processed_interpolations_new_{SEQ}_idx00.mkv.json", None, '{"frames": {', '{"frames": {"3": [], ',
+     "frame 3: frame key '3' occurs twice"),
+    (f"{SEQ}_idx00.mkv.json", "raw", '{"frames": {', '{"frames": {"2": [], ', "frame 2: frame key '2' occurs twice"),
+    (f"new_{SEQ}_idx00.mkv.json", "gt", '"box": {"x1": 108.0', '"box": {"x1": 5.0, "x1": 108.0',
+     "key 'x1' occurs twice in one object"),
+])
+def test_a_key_written_twice_is_refused(root, name, source, old, new, message):
+    path = root / SEQ / name
+    text = path.read_text(encoding="utf-8")
+    assert old in text
+    path.write_text(text.replace(old, new, 1), encoding="utf-8")
+    with pytest.raises(InputError, match=message) as error:
+        stip.read_video(root, SEQ, source=source)
+    assert str(path) in str(error.value)
+
+
+@pytest.mark.parametrize("table, message", [
+    ({"default": {"train": ["palo_alto_1"], "test": ["palo_alto_1"]}},
+     "default/test: sequence 'palo_alto_1' is already in split 'train'"),
+    ({"default": {"train": ["palo_alto_1", "palo_alto_1"]}}, "default/train: sequence 'palo_alto_1' is already in"),
+    ({"default": {"test": ["nowhere"]}}, "default/test: names sequence 'nowhere'"),
+])
+def test_bad_split_override_names_the_split(tmp_path, table, message):
+    (tmp_path / "palo_alto_1").mkdir()
+    _write_json(tmp_path / "palo_alto_1" / "new_palo_alto_1_idx00.mkv.json", {"frames": {}})
+    _write_json(tmp_path / "splits.json", table)
+    with pytest.raises(InputError, match=message) as error:
+        stip.read_splits(tmp_path)
+    assert str(tmp_path / "splits.json") in str(error.value)
+
+
+def test_split_override_with_a_split_type_written_twice(tmp_path):
+    (tmp_path / "palo_alto_1").mkdir()
+    _write_json(tmp_path / "palo_alto_1" / "new_palo_alto_1_idx00.mkv.json", {"frames": {}})
+    (tmp_path / "splits.json").write_text('{"default": {}, "default": {"test": ["palo_alto_1"]}}', encoding="utf-8")
+    with pytest.raises(InputError, match="key 'default' occurs twice"):
+        stip.read_splits(tmp_path)

@@ -27,6 +27,10 @@ MAX_COORDINATE = 1e7
 MAX_FRAMES = 1_000_000  # about 9 hours at 30 fps; per-frame context arrays are this long
 MAX_IMAGE_SIDE = 100_000
 _VIDEO_ID = re.compile(r"(set\d+)_(video_\d+)")
+REQUIRED_OBD_FIELDS = ("OBD_speed", "heading_angle")
+"""OBD attributes a frame element must carry: the vehicle action and the ego-motion features come from them."""
+OBD_RANGES = {"OBD_speed": (0.0, 400.0), "latitude": (-90.0, 90.0), "longitude": (-180.0, 180.0)}
+"""Bounds of OBD attributes with a physical range (km/h, degrees); the others need only be finite."""
 
 
 def _manifest() -> dict:
@@ -128,6 +132,8 @@ def _float(value: str | None, path: Path, record: str, name: str) -> float:
         number = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         raise InputError(f"{name} is {_show(value)}, not a number", path, record) from None
+    if "_" in str(value):  # float() reads '1_0' as 10; no number in an XML file has an underscore
+        raise InputError(f"{name} is {_show(value)}, not a number", path, record)
     if not math.isfinite(number) or abs(number) > MAX_COORDINATE:
         raise InputError(f"{name} is {_show(value)}, not a finite number", path, record)
     return number
@@ -337,6 +343,20 @@ def _vehicle_action(speed_kmh: np.ndarray, known: np.ndarray, fps: float) -> np.
     return np.where(known > 0, action, 0).astype(np.int8)
 
 
+def _obd_value(element: ET.Element, source: str, path: Path, record: str) -> float | None:
+    """One OBD attribute of a frame element (None when absent and optional), refused outside its range."""
+    text = element.get(source)
+    if text is None:
+        if source in REQUIRED_OBD_FIELDS:
+            raise InputError(f"{source} is missing", path, record)
+        return None
+    value = _float(text, path, record, source)
+    low, high = OBD_RANGES.get(source, (-MAX_COORDINATE, MAX_COORDINATE))
+    if not low <= value <= high:
+        raise InputError(f"{source} is {_show(text)}, outside {low:g}..{high:g}", path, record)
+    return value
+
+
 def _vehicle_context(path: Path, n_frames: int, fps: float) -> dict[str, np.ndarray]:
     fields = _manifest()["obd_fields"]
     context = {name: np.zeros(n_frames, np.float32) for name in fields.values()}
@@ -348,10 +368,12 @@ def _vehicle_context(path: Path, n_frames: int, fps: float) -> dict[str, np.ndar
             record = f"frame {frame}"
             if not 0 <= frame < n_frames:
                 raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
+            if known[frame]:
+                raise InputError(f"frame {frame} occurs twice", path, record)
             for source, name in fields.items():
-                text = frame_element.get(source)
-                if text is not None:
-                    context[name][frame] = _float(text, path, record, source)
+                value = _obd_value(frame_element, source, path, record)
+                if value is not None:
+                    context[name][frame] = value
             known[frame] = 1
     context["vehicle_known"] = known
     context["vehicle_action"] = _vehicle_action(context["obd_speed"].astype(np.float64), known, fps)

@@ -15,6 +15,7 @@ import json
 import math
 import pickle
 import re
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -136,11 +137,38 @@ def _override_splits(table: Any, videos: set[str], path: Path, split_type: str) 
         for name in names:
             if name not in videos:
                 raise InputError(f"names sequence {show_value(name)}, which has no front-camera annotation", path, record)
+            if name in result:
+                raise InputError(f"sequence {show_value(name)} is already in split {result[name]!r}", path, record)
             result[name] = split
     return result
 
 
 # ------------------------------------------------------------------------------ parsing helpers
+
+
+class _DuplicateKey(ValueError):
+    """A JSON object names one key twice (json.loads would keep the last silently)."""
+
+    def __init__(self, key: str, keys: list[str]):
+        super().__init__(key)
+        self.key = key
+        self.in_frames = all(re.fullmatch(r"\s*-?\d+\s*", k) for k in keys)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """object_pairs_hook of json.loads: a dict, refusing a key that occurs twice."""
+    result = dict(pairs)
+    if len(result) != len(pairs):
+        keys = [k for k, _ in pairs]
+        raise _DuplicateKey(next(k for k, n in Counter(keys).items() if n > 1), keys)
+    return result
+
+
+def _duplicate_key_error(error: _DuplicateKey, path: Path) -> InputError:
+    """The one-line error of a key that occurs twice: a frame key names its frame as the record."""
+    if error.in_frames:
+        return InputError(f"frame key {show_value(error.key)} occurs twice", path, f"frame {_label(error.key.strip())}")
+    return InputError(f"key {show_value(error.key)} occurs twice in one object", path)
 
 
 def _load_json(path: Path) -> Any:
@@ -151,7 +179,9 @@ def _load_json(path: Path) -> Any:
     except (OSError, UnicodeDecodeError) as error:
         raise InputError(f"unreadable ({_one_line(error)})", path) from None
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as error:
+        raise _duplicate_key_error(error, path) from None
     except json.JSONDecodeError as error:
         raise InputError(f"malformed JSON ({error.msg} at line {error.lineno} column {error.colno})", path) from None
     except RecursionError:
@@ -188,6 +218,8 @@ def _frames(path: Path) -> dict[int, list]:
     frames: dict[int, list] = {}
     for key, objects in data["frames"].items():
         number = _integer_key(key, path)
+        if number in frames:
+            raise InputError(f"frame key {show_value(key)} repeats frame {number}", path, f"frame {number}")
         if not isinstance(objects, list):
             raise InputError(f"frame holds {type(objects).__name__}, not a list of objects", path, f"frame {number}")
         frames[number] = objects
