@@ -134,6 +134,16 @@ def test_from_cv_names_the_real_flags_to_drop(tiny_cache, tmp_path, captured):
     assert not captured and not (tmp_path / "run").exists()
 
 
+def test_a_horizon_given_with_the_benchmark_protocol_is_refused_not_ignored(tiny_cache, tmp_path, captured):
+    for command in (["train", "--out", tmp_path / "run"], ["cv", "--json", tmp_path / "cv.json"]):
+        assert_one_line(invoke(*command, "--cache", tiny_cache, "--protocol", "benchmark", "--horizon", "60"),
+                        "--horizon does not apply to --protocol benchmark")
+    assert not captured and not (tmp_path / "cv.folds").exists()
+    done = invoke("train", "--cache", tiny_cache, "--out", tmp_path / "run", "--protocol", "benchmark")
+    assert done.exit_code == 0, done.output
+    assert captured[-1].resolved().horizon_frames == 1
+
+
 def test_a_cv_with_a_bad_setting_writes_nothing(split_cache, tmp_path):
     cv_json = tmp_path / "cv.json"
     assert_one_line(invoke("cv", "--cache", split_cache, "--json", cv_json, "--folds", "2", "--no-progress", *FAST,

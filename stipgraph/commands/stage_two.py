@@ -8,6 +8,7 @@ from typing import Any, Callable
 import click
 
 from stipgraph.commands.common import check_outputs, format_metrics, guarded
+from stipgraph.errors import InputError
 from stipgraph.graphmodel.registry import help_text
 
 
@@ -105,6 +106,15 @@ def _without_defaults_set(options: dict[str, Any], overrides: tuple[str, ...]) -
             if name not in named or context.get_parameter_source(name) != click.core.ParameterSource.DEFAULT}
 
 
+def _refuse_horizon_of_benchmark(options: dict[str, Any]) -> None:
+    """`--horizon` given with `--protocol benchmark`, which predicts one label per window: refused, not ignored."""
+    context = click.get_current_context()
+    if (options.get("protocol") == "benchmark"
+            and context.get_parameter_source("horizon_frames") == click.core.ParameterSource.COMMANDLINE):
+        raise InputError("--horizon does not apply to --protocol benchmark, which predicts one label per window "
+                         "(crossing within its event window); drop --horizon")
+
+
 @click.command()
 @_train_options
 @guarded
@@ -131,6 +141,7 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
         config = train_config_from_cv(from_cv, given, _flags(), cache=options["cache"], out=options["out"],
                                       seed=options["seed"], resume=options.get("resume"))
     else:
+        _refuse_horizon_of_benchmark(options)
         config = train_config(overrides, TRAIN_FLAGS, **_without_defaults_set(options, overrides))
     result = training.run(config)
     if result.get("skipped"):  # a classical model under torchrun, on a rank other than 0
@@ -165,6 +176,7 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
     from stipgraph.graphmodel.cv import CVConfig, run_cv
     from stipgraph.graphmodel.options import train_config
 
+    _refuse_horizon_of_benchmark(options)
     settings = train_config(overrides, TRAIN_FLAGS, out=out or Path(json_out).with_suffix(".folds"),
                             **_without_defaults_set(options, overrides))
     config = CVConfig(train=settings, json_out=json_out, out=out, folds=folds, repeats=repeats,
