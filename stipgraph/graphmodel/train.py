@@ -12,7 +12,8 @@ and last.pt, rewritten after every epoch, holds everything the next epoch depend
 optimiser, scheduler, torch and numpy RNG states, history, best-so-far), so a run killed at any
 moment and restarted with `resume` ends bit-for-bit where an uninterrupted run would. A non-finite
 loss or gradient stops training with one line naming the epoch and batch; the checkpoints of the
-last good epoch stay. Classical models are fitted once on the same windows.
+last good epoch stay, or, where the fresh run replaced an earlier one in its folder, that run comes
+back (`run_replace`). Classical models are fitted once on the same windows.
 
 Under torchrun (`distributed.py`) each process trains on its share of every batch through DDP; rank 0
 alone reads last.pt, validates, calibrates and writes the run folder, and sends what every rank needs
