@@ -121,7 +121,7 @@ def child_cached(args: argparse.Namespace) -> dict[str, Any]:
         with open_cache(cfg.cache) as cache:
             samples = spec.task.sample_set(cache, cfg.train_splits, cfg, None)
             facts = spec.task.facts(cfg, samples, cache)
-        model = rundir.build_network(spec, train._model_config(spec, cfg, facts)).to(cfg.device)
+        model = rundir.build_network(spec, train.model_config(spec, cfg, facts)).to(cfg.device)
         model.set_feature_stats(samples.feature_stats())
         loss_fn = spec.task.loss(cfg, samples)
         optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -64,12 +64,17 @@ def _check_parent(path: Path) -> None:
         raise InputError(f"cannot be written: the directory {ancestor} is not writable", path)
 
 
+def _refuse_directory(path: Path) -> None:
+    """Refuse a directory where a file is to be written."""
+    if path.is_dir():
+        raise InputError("is a directory, not a file; give the path of a file to write", path)
+
+
 def check_output_file(path: str | Path) -> Path:
     """Refuse, before any work, an output file that cannot be written: a directory at `path`, a file in
     the way of its folder, an unwritable folder; one InputError naming `path` as given."""
     path = Path(path)
-    if path.is_dir():
-        raise InputError("is a directory, not a file; give the path of a file to write", path)
+    _refuse_directory(path)
     _check_parent(path)
     return path
 
@@ -112,8 +117,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     `path`, never the temporary file; a directory at `path` is refused before anything is written."""
     path = Path(path)
     temporary = temporary_path(path)
-    if path.is_dir():
-        raise InputError("is a directory, not a file; give the path of a file to write", path)
+    _refuse_directory(path)
     try:
         yield temporary
         fsync_path(temporary)

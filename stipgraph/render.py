@@ -114,10 +114,10 @@ def _frames(source: Source) -> tuple[Iterator[tuple[int, np.ndarray | None]], in
         return ((index, None) for index in range(video.n_frames)), video.n_frames, float(video.fps)
     info = probe_video(source.clip)
     count = info.n_frames if info.n_frames > 0 else video.n_frames
-    annotated = [int(np.max(item.frames)) for item in (*video.tracks, *video.objects) if len(item.frames)]
-    if annotated and max(annotated) >= count:  # a clip of another video, or cut short: its boxes would be lost
+    last = max((int(np.max(item.frames)) for item in (*video.tracks, *video.objects) if len(item.frames)), default=-1)
+    if last >= count:  # a clip of another video, or cut short: its boxes would be lost
         raise InputError(f"the clip has {count} frames, but its annotations ({video.video_id}) have boxes up to "
-                         f"frame {max(annotated)}; is it the clip of these annotations?", source.clip)
+                         f"frame {last}; is it the clip of these annotations?", source.clip)
     fps = info.fps if info.fps > 0 else float(video.fps)
     return iter_frames(source.clip, range(count), expected_size=(video.width, video.height)), count, fps
 

@@ -172,9 +172,8 @@ def check_cache_command(cache: Path) -> None:
 def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
     """Join the caches of `features --shard i/n` runs into one cache."""
     from stipgraph.cache.merge import merge_caches
-    from stipgraph.cache.writer import check_cache_out
 
-    check_outputs(files=[check_cache_out(out)])
+    check_outputs(files=[out])  # merge_caches refuses an out that is not X.h5 before it reads a shard
     path = merge_caches(list(shards), out)
     click.echo(f"merged {len(shards)} shards into {path}")
 

@@ -35,7 +35,6 @@ from stipgraph.graphmodel import distributed, rundir, train
 from stipgraph.graphmodel.bootstrap import DRAWS, combine, metric_replicates, summarise
 from stipgraph.graphmodel.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
 from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
-from stipgraph.graphmodel.models.config import architecture_config
 from stipgraph.io import canonical_json, write_atomic, write_json_atomic
 
 CV_CONFIG_FILE = "cv_config.json"
@@ -116,14 +115,6 @@ def _fold_folders(folder: Path, finished: bool) -> list[Path]:
     return [path for path in folds if (path / OOF_FILE).is_file()] if finished else folds
 
 
-def _check_model_settings(spec: Any, train_cfg: TrainConfig, facts: dict[str, Any]) -> None:
-    """Build the model config every fold builds, so a bad setting is refused (InputError) before the cv writes."""
-    try:
-        architecture_config(spec.config, spec.name, train_cfg.architecture, facts, train_cfg.horizon_frames)
-    except (TypeError, ValueError) as error:
-        raise InputError(str(error)) from None
-
-
 def _save_oof(path: Path, held_out: list[str], keys: list[tuple[str, str, int]], outputs: dict[str, np.ndarray],
               epochs_run: int) -> None:
     arrays = {f"output_{name}": values for name, values in outputs.items()}
@@ -170,7 +161,7 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
     with open_cache(train_cfg.cache) as cache:
         identity_of_cache = cache.identity()
         everything = task.sample_set(cache, LABELLED_SPLITS, train_cfg)
-        _check_model_settings(spec, train_cfg, task.facts(train_cfg, everything, cache))
+        train.model_config(spec, train_cfg, task.facts(train_cfg, everything, cache))  # bad settings before writing
         labelled_videos = sorted({row["video"] for row in cache.rows(LABELLED_SPLITS)})
     videos = np.array([w.video for w in everything.windows])
     labels = np.array([int(w.label) for w in everything.windows])

@@ -149,7 +149,8 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         return _train_network(spec, cfg, context)
 
 
-def _model_config(spec: registry.ModelSpec, cfg: TrainConfig, facts: dict[str, Any]) -> Any:
+def model_config(spec: registry.ModelSpec, cfg: TrainConfig, facts: dict[str, Any]) -> Any:
+    """The model config a run of `cfg` builds from the data's `facts`; a bad setting is one InputError."""
     try:
         return architecture_config(spec.config, spec.name, cfg.architecture, facts, cfg.horizon_frames)
     except (TypeError, ValueError) as error:
@@ -163,7 +164,7 @@ def _fit_classical(spec: registry.ModelSpec, cfg: TrainConfig) -> dict[str, Any]
     data = load_data(spec, cfg)
     if cfg.from_cv is not None and data.val is None:
         _check_cv_cache(cfg, data)
-    model_cfg = _model_config(spec, cfg, data.facts)
+    model_cfg = model_config(spec, cfg, data.facts)
     gate_set = None
     if model_cfg.gate_stride is not None:  # denser train windows for the switching recogniser
         with open_cache(cfg.cache) as cache:
@@ -343,7 +344,7 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
     if cfg.from_cv is not None and val_set is None:
         context.from_main(lambda: _check_cv_cache(cfg, data))
 
-    model_cfg = _model_config(spec, cfg, data.facts)
+    model_cfg = model_config(spec, cfg, data.facts)
     model = rundir.build_network(spec, model_cfg).to(cfg.device)
     model.set_feature_stats(train_set.feature_stats())
     if getattr(model, "wide", None) is not None:
