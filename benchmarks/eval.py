@@ -36,9 +36,10 @@ import torch
 from stipgraph.cache.reader import open_cache
 from stipgraph.extract.config import FeaturesConfig
 from stipgraph.extract.run import run_features
-from stipgraph.graphmodel import evaluate, rundir, train
-from stipgraph.graphmodel.config import EvalConfig
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.training import rundir, train
+from stipgraph.graphmodel.settings.config import EvalConfig
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.sample_data import unpack_bundled_jaad
 
 

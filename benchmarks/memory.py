@@ -126,8 +126,8 @@ def child_train(
     """One training run on `cache`, measured, with the most bytes of track arrays its sample sets held."""
     import torch
 
-    from stipgraph.graphmodel import train
-    from stipgraph.graphmodel.config import CrossingTrainConfig
+    from stipgraph.graphmodel.training import train
+    from stipgraph.graphmodel.settings.config import CrossingTrainConfig
     from stipgraph.graphmodel.tasks.crossing_samples import SampleSet
 
     torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])  # imports torch._dynamo (about 70 MB) before the baseline

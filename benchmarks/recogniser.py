@@ -35,7 +35,10 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stipgraph.cache.reader import open_cache  # noqa: E402
-from stipgraph.graphmodel import bootstrap, compare, cv, options, train  # noqa: E402
+from stipgraph.graphmodel.scoring import bootstrap  # noqa: E402
+from stipgraph.graphmodel.experiments import compare, cv  # noqa: E402
+from stipgraph.graphmodel.settings import options  # noqa: E402
+from stipgraph.graphmodel.training import train  # noqa: E402
 from stipgraph.graphmodel.models import classical  # noqa: E402
 
 

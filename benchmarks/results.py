@@ -29,9 +29,9 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # beside the script: its helpers
 from machine import cpu_model  # noqa: E402
 
-from stipgraph.graphmodel import compare  # noqa: E402
-from stipgraph.graphmodel.cv import POOLED_FILE  # noqa: E402
-from stipgraph.graphmodel.recipes import RECIPES  # noqa: E402
+from stipgraph.graphmodel.experiments import compare  # noqa: E402
+from stipgraph.graphmodel.experiments.cv import POOLED_FILE  # noqa: E402
+from stipgraph.graphmodel.settings.recipes import RECIPES  # noqa: E402
 
 
 def recipe_options(model: str, family: str) -> list[str]:
@@ -224,7 +224,7 @@ def protocol_table(results: dict[str, dict[str, Any]], protocol: str, commands: 
 
 def figures(results: dict[str, dict[str, Any]], out: Path, folder: Path) -> list[str]:
     """The figures of docs/results.md: accuracy per future frame (30/60/90), reliability, training loss."""
-    from stipgraph.graphmodel import report
+    from stipgraph.graphmodel.evaluation import report
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -272,7 +272,7 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
         + (" (reduced test run)" if reduced else "") + ".",
         "",
         "The graph rows run the graph model with the settings of its default recipe (`--recipe cv`, "
-        "`stipgraph/graphmodel/recipes.py`), spelled out in their options. Those settings were chosen on these "
+        "`stipgraph/graphmodel/settings/recipes.py`), spelled out in their options. Those settings were chosen on these "
         "same folds among some thirty variants of the graph model (epochs, the switching head and its loss, box "
         "and ego-compensated motion, the pedestrian skip, neighbourhood dropout 0 to 0.95 and node dropout, "
         "weight decay, network size, denser training windows, the start branch's weight 1, 3, 6 or 12, the wide "

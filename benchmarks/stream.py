@@ -33,10 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from machine import cpu_model  # noqa: E402
 
-from stipgraph.graphmodel.models.config import ModelConfig, settable_fields  # noqa: E402
+from stipgraph.graphmodel.settings.model import ModelConfig, settable_fields  # noqa: E402
 from stipgraph.graphmodel.models.graph import GraphIntentModel  # noqa: E402
 from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
-from stipgraph.graphmodel.recipes import recipe_settings  # noqa: E402
+from stipgraph.graphmodel.settings.recipes import recipe_settings  # noqa: E402
 from stipgraph.online.runtime import OnnxRuntimeStep  # noqa: E402
 
 DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
@@ -46,7 +46,7 @@ VARIANTS = ("eager", "torchscript", "onnxruntime", "window")
 
 def build(args: argparse.Namespace) -> GraphIntentModel:
     if args.checkpoint:
-        from stipgraph.graphmodel import rundir
+        from stipgraph.graphmodel.training import rundir
 
         run = rundir.load_run(Path(args.checkpoint))
         if run.network is None:

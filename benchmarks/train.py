@@ -104,8 +104,8 @@ def child_cached(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
     from stipgraph.cache.reader import open_cache
-    from stipgraph.graphmodel import engine, rundir, train
-    from stipgraph.graphmodel.options import train_config
+    from stipgraph.graphmodel.training import engine, rundir, train
+    from stipgraph.graphmodel.settings.options import train_config
 
     torch.set_num_threads(args.threads)
     cfg = train_config(cache=args.cache, out=Path(args.scratch) / "cached", model="graph", obs_frames=args.obs,

@@ -12,9 +12,10 @@ def run_demo(out: Path, epochs: int | None = None) -> list[tuple[str, dict[str, 
     """Features, training and val evaluation on the bundled JAAD annotations; returns titled results."""
     from stipgraph.extract.config import FeaturesConfig
     from stipgraph.extract.run import run_features
-    from stipgraph.graphmodel import evaluate, train
-    from stipgraph.graphmodel.config import EvalConfig
-    from stipgraph.graphmodel.options import train_config
+    from stipgraph.graphmodel.evaluation import evaluate
+    from stipgraph.graphmodel.training import train
+    from stipgraph.graphmodel.settings.config import EvalConfig
+    from stipgraph.graphmodel.settings.options import train_config
 
     out = Path(out)
     root = unpack_bundled_jaad(out)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import rundir
+from stipgraph.graphmodel.training import rundir
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
 from stipgraph.io import atomic_path, write_atomic
 

@@ -28,7 +28,7 @@ from stipgraph.extract.geometry import (
     pedestrian_features,
 )
 from stipgraph.extract.run import run_features
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.settings.options import train_config
 
 JAAD_SMALL_DIGEST = "df9619b178723b97320ce60218687dfcc7ea69615c39adf03b93ee6cba0be103"
 """SHA-256 of the geometry cache of `small_jaad_root` (its field lists, encoder and every video's
@@ -255,8 +255,9 @@ def test_manifest_context_block_comes_first_and_a_dataset_without_any_is_refused
 @pytest.mark.parametrize("dataset", ["stip", "pie"])
 def test_synthetic_geometry_features_train_and_evaluate(dataset, tmp_path):
     from stipgraph.datasets import synth
-    from stipgraph.graphmodel import evaluate, train
-    from stipgraph.graphmodel.config import EvalConfig
+    from stipgraph.graphmodel.evaluation import evaluate
+    from stipgraph.graphmodel.training import train
+    from stipgraph.graphmodel.settings.config import EvalConfig
 
     root = synth.generate(dataset, tmp_path / dataset, videos=3, seed=0, frames=40, write_videos=False)
     cache = run_features(FeaturesConfig(dataset=dataset, root=root, out=tmp_path / "cache.h5", progress=False))

@@ -28,9 +28,10 @@ from stipgraph.extract import geometry
 from stipgraph.extract.config import FeaturesConfig, config_json
 from stipgraph.extract.encoders import IMAGENET_FILE
 from stipgraph.extract.run import run_features
-from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.config import EvalConfig
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.config import EvalConfig
+from stipgraph.graphmodel.settings.options import train_config
 
 torch.set_num_threads(1)
 FRAMES, WIDTH, HEIGHT, SIZE, MAX_OBJECTS = 24, 160, 96, 64, 2

@@ -11,8 +11,8 @@ from support.model_inputs import build_model, random_model_inputs, small_model_c
 
 from stipgraph.cache.spatial import context_spatial_vectors, spatial_vector
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.config import CrossingTrainConfig, aux_loss_weights
-from stipgraph.graphmodel.models.config import ModelConfig, architecture_config
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig, aux_loss_weights
+from stipgraph.graphmodel.settings.model import ModelConfig, architecture_config
 from stipgraph.graphmodel.models.graph import CONTRACT_KEYS, GraphIntentModel
 from stipgraph.graphmodel.models.layers import (
     boxes_from_spatial,
@@ -22,8 +22,8 @@ from stipgraph.graphmodel.models.layers import (
     switching_logits,
 )
 from stipgraph.graphmodel.models.motion import _asinh, box_motion, chain_motion, ego_motion
-from stipgraph.graphmodel.options import train_config
-from stipgraph.graphmodel.rundir import initialise_from
+from stipgraph.graphmodel.settings.options import train_config
+from stipgraph.graphmodel.training.rundir import initialise_from
 from stipgraph.protocols import AUX_NAMES
 
 torch.set_num_threads(2)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stipgraph.graphmodel.bootstrap import BinaryScores, interval, metric_intervals, video_draws
-from stipgraph.graphmodel.metrics import binary_metrics, paper_metrics
+from stipgraph.graphmodel.scoring.bootstrap import BinaryScores, interval, metric_intervals, video_draws
+from stipgraph.graphmodel.scoring.metrics import binary_metrics, paper_metrics
 
 
 def scored(n_windows=60, frames=5, seed=0):

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import calibrate, evaluate, train
-from stipgraph.graphmodel.config import EvalConfig
-from stipgraph.graphmodel.metrics import expected_calibration_error
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.scoring import calibrate
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.config import EvalConfig
+from stipgraph.graphmodel.scoring.metrics import expected_calibration_error
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.io import sha256_file
 
 PNG = b"\x89PNG\r\n\x1a\n"

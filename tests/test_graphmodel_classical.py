@@ -19,13 +19,15 @@ from torch.nn import functional as F
 from stipgraph.cache.reader import open_cache
 from stipgraph.cache.spatial import context_spatial_vectors
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import evaluate, registry, rundir, train
-from stipgraph.graphmodel.config import CrossingTrainConfig, EvalConfig
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.settings import registry
+from stipgraph.graphmodel.training import rundir, train
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig, EvalConfig
 from stipgraph.graphmodel.models import classical as baselines
-from stipgraph.graphmodel.models.config import ModelConfig
+from stipgraph.graphmodel.settings.model import ModelConfig
 from stipgraph.graphmodel.models.graph import CONTRACT_KEYS
-from stipgraph.graphmodel.options import train_config
-from stipgraph.graphmodel.runlog import metric_columns
+from stipgraph.graphmodel.settings.options import train_config
+from stipgraph.graphmodel.training.runlog import metric_columns
 from stipgraph.graphmodel.tasks.crossing import VAL_COLUMNS, split_metrics
 from stipgraph.graphmodel.tasks.crossing_samples import INPUT_KEYS
 from stipgraph.protocols import AUX_NAMES

@@ -13,9 +13,9 @@ from test_graphmodel_cv import cv_config
 
 from stipgraph.cli import main
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.bootstrap import metric_intervals
-from stipgraph.graphmodel.compare import Pooled, load_pooled, lookup, paired, verdict
-from stipgraph.graphmodel.cv import run_cv
+from stipgraph.graphmodel.scoring.bootstrap import metric_intervals
+from stipgraph.graphmodel.experiments.compare import Pooled, load_pooled, lookup, paired, verdict
+from stipgraph.graphmodel.experiments.cv import run_cv
 
 
 def planted(seed: int = 0, videos: int = 30, per_video: int = 12) -> tuple[Pooled, Pooled]:

@@ -19,10 +19,11 @@ from conftest import TEST_VIDEO
 from stipgraph.cache.reader import FeatureCache, open_cache
 from stipgraph.cli import main
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.config import EvalConfig
-from stipgraph.graphmodel.cv import CVConfig, assign_folds, run_cv
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.config import EvalConfig
+from stipgraph.graphmodel.experiments.cv import CVConfig, assign_folds, run_cv
+from stipgraph.graphmodel.settings.options import train_config
 
 SETTINGS = dict(obs_frames=10, horizon_frames=6, stride_frames=10, epochs=2, batch_size=32, hidden_size=16,
                 edge_dim=8, num_threads=1, progress=False)
@@ -114,7 +115,7 @@ import sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[2])
 from test_graphmodel_cv import cv_config
-from stipgraph.graphmodel.cv import run_cv
+from stipgraph.graphmodel.experiments.cv import run_cv
 run_cv(cv_config(Path(sys.argv[1]), Path(sys.argv[3])))
 """
 

@@ -22,8 +22,8 @@ from support.ddp_worker import Values, run_rank
 
 from stipgraph.cli import main
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import distributed, train
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.training import distributed, train
+from stipgraph.graphmodel.settings.options import train_config
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available() or not torch.distributed.is_gloo_available(),
                                 reason="needs torch.distributed with gloo")

@@ -11,10 +11,11 @@ from support.windows import classical_probabilities, probabilities_of, samples_o
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.cli import main
-from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.config import EvalConfig
-from stipgraph.graphmodel.ensemble import run_ensemble
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.config import EvalConfig
+from stipgraph.graphmodel.evaluation.ensemble import run_ensemble
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.graphmodel.tasks.crossing import split_metrics
 
 SETTINGS = dict(obs_frames=10, horizon_frames=6, stride_frames=10, num_threads=1, progress=False)

@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import evaluate, train
-from stipgraph.graphmodel.config import EvalConfig
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.config import EvalConfig
+from stipgraph.graphmodel.settings.options import train_config
 
 DESIGN_KEYS = {"protocol", "split", "horizon", "samples", "accuracy_mean", "accuracy_last", "auc", "auc_benchmark",
                "f1", "precision", "recall", "ece", "onset"}
@@ -144,7 +145,7 @@ def test_classical_runs_are_trained_and_evaluated_through_the_same_entry_points(
 
 
 def test_report_figures_from_eval_json_and_metrics_csv(run_dir, tiny_cache, tmp_path):
-    from stipgraph.graphmodel import report
+    from stipgraph.graphmodel.evaluation import report
 
     paper = tmp_path / "val.json"
     bench = tmp_path / "bench.json"

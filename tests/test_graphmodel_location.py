@@ -12,20 +12,22 @@ from sklearn.metrics import roc_auc_score
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import evaluate, registry, rundir, train
-from stipgraph.graphmodel.config import EvalConfig, LocationTrainConfig
+from stipgraph.graphmodel.evaluation import evaluate
+from stipgraph.graphmodel.settings import registry
+from stipgraph.graphmodel.training import rundir, train
+from stipgraph.graphmodel.settings.config import EvalConfig, LocationTrainConfig
 from stipgraph.graphmodel.models.location import (
     LocationGraphModel,
     LocationModelConfig,
     star_adjacency,
 )
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.graphmodel.tasks.location import (
     NODE_GEOMETRY_FIELDS,
     LocationSampleSet,
     node_geometry,
 )
-from stipgraph.graphmodel.tasks.location_windows import (
+from stipgraph.location_protocol import (
     DEFAULT_TRAPEZOID,
     LabelledTrack,
     cumulative_targets,

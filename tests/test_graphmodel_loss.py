@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.config import CrossingTrainConfig
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig
 from stipgraph.graphmodel.models.layers import switching_branch_logits, switching_logits
 from stipgraph.graphmodel.tasks.crossing import WindowLoss
 

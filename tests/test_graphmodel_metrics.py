@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stipgraph.graphmodel.metrics import (
+from stipgraph.graphmodel.scoring.metrics import (
     PAPER_KEYS,
     benchmark_metrics,
     binary_metrics,

@@ -9,7 +9,7 @@ import pytest
 import torch
 from support.online_runs import train_run
 
-from stipgraph.graphmodel import rundir
+from stipgraph.graphmodel.training import rundir
 from stipgraph.graphmodel.models import classical
 from stipgraph.graphmodel.models.summary import SUMMARY_DIM, window_summary
 

@@ -8,9 +8,9 @@ from click.testing import CliRunner
 
 from stipgraph.cli import main
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.config import CrossingTrainConfig
-from stipgraph.graphmodel.options import train_config
-from stipgraph.graphmodel.recipes import RECIPES, recipe_settings
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig
+from stipgraph.graphmodel.settings.options import train_config
+from stipgraph.graphmodel.settings.recipes import RECIPES, recipe_settings
 
 
 def test_cv_recipe_fills_only_what_is_not_given():

@@ -18,20 +18,20 @@ from conftest import SMALL_TRAIN, SMALL_VAL
 
 from stipgraph.cache.reader import FeatureCache, open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import engine, train
-from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
-from stipgraph.graphmodel.options import train_config
-from stipgraph.graphmodel.run_replace import REPLACED_DIR
-from stipgraph.graphmodel.rundir import LAST_FILE, load_run
-from stipgraph.graphmodel.runlog import METRICS_FILE
+from stipgraph.graphmodel.training import engine, train
+from stipgraph.graphmodel.settings.config import LABELLED_SPLITS, TrainConfig
+from stipgraph.graphmodel.settings.options import train_config
+from stipgraph.graphmodel.training.run_replace import REPLACED_DIR
+from stipgraph.graphmodel.training.rundir import LAST_FILE, load_run
+from stipgraph.graphmodel.training.runlog import METRICS_FILE
 from stipgraph.graphmodel.tasks.crossing import CROSSING, WindowLoss
 
 TEST_VIDEO = SMALL_VAL[2]
 
 CHILD = """
 import json, sys
-from stipgraph.graphmodel import train
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.options import train_config
 fields, options = json.loads(sys.argv[1])
 train.run(train_config(**fields, **options, resume=True))
 """

@@ -11,8 +11,8 @@ from click.testing import CliRunner
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.cli import main
-from stipgraph.graphmodel import train
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.graphmodel.tasks.crossing_samples import SampleSet
 from stipgraph.graphmodel.tasks.statistics import RunningStats
 from stipgraph.protocols import make_windows

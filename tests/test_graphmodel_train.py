@@ -14,8 +14,9 @@ from support.windows import samples_of
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import registry, rundir, train
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.settings import registry
+from stipgraph.graphmodel.training import rundir, train
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.graphmodel.tasks import crossing
 
 

@@ -11,7 +11,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "stipgraph"
 LAYERS = (
     ("stipgraph.version", "stipgraph.errors", "stipgraph.io"),
-    ("stipgraph.protocols",),
+    ("stipgraph.protocols", "stipgraph.location_protocol"),
     ("stipgraph.datasets", "stipgraph.cache", "stipgraph.data", "stipgraph.data_manifest"),
     ("stipgraph.extract", "stipgraph.graphmodel"),
     ("stipgraph.sample_data", "stipgraph.demo", "stipgraph.online", "stipgraph.export", "stipgraph.render"),
@@ -24,6 +24,8 @@ FORBIDDEN = {
 }
 """Package -> packages it must never import, even where the layers would allow it."""
 CACHE_MAY_IMPORT = ("stipgraph.cache", "stipgraph.errors", "stipgraph.io", "stipgraph.protocols", "stipgraph.version")
+STAGE_TWO_ROOMS = ("scoring", "settings", "models", "tasks", "training", "evaluation", "experiments")
+"""Stage two's rooms (`stipgraph.graphmodel.<room>`), lowest first: a room imports its own and lower rooms only."""
 CLI_ENTRY = "stipgraph.__main__"
 """`python -m stipgraph`: the command line's own entry point, the one module that imports `cli`."""
 
@@ -74,6 +76,14 @@ def layer_of(module: str) -> int:
     return best[0]
 
 
+def room_of(module: str) -> int:
+    """The rank of a stage-two module's room in `STAGE_TWO_ROOMS`; an AssertionError for a module in none."""
+    parts = module.split(".")
+    assert len(parts) > 3 and parts[:2] == ["stipgraph", "graphmodel"] and parts[2] in STAGE_TWO_ROOMS, (
+        f"{module} is in no room of STAGE_TWO_ROOMS; put it in one")
+    return STAGE_TWO_ROOMS.index(parts[2])
+
+
 def within(module: str, package: str) -> bool:
     return module == package or module.startswith(package + ".")
 
@@ -86,6 +96,15 @@ def test_every_module_has_a_layer(graph):
 def test_no_import_goes_up_a_layer(graph):
     wrong = [f"{module} -> {target}" for module, targets in graph.items() for target in targets
              if target.startswith("stipgraph") and layer_of(target) > layer_of(module)]
+    assert not wrong, wrong
+
+
+def test_stage_two_is_in_rooms_and_no_room_imports_a_higher_one(graph):
+    stage_two = [module for module in graph if within(module, "stipgraph.graphmodel")
+                 and module not in ("stipgraph.graphmodel", *(f"stipgraph.graphmodel.{room}" for room in STAGE_TWO_ROOMS))]
+    assert stage_two
+    wrong = [f"{module} -> {target}" for module in stage_two for target in graph[module]
+             if target in stage_two and room_of(target) > room_of(module)]
     assert not wrong, wrong
 
 
@@ -132,6 +151,7 @@ def test_the_rules_catch_what_they_forbid(tmp_path):
     """The checks above see through `from package import module` and function-local imports."""
     source = tmp_path / "stipgraph" / "extract" / "bad.py"
     source.parent.mkdir(parents=True)
-    source.write_text("def f():\n    from stipgraph.graphmodel import train\n    import support.mutate\n")
-    found = imports_of(source, {"stipgraph.graphmodel.train"})
-    assert {"stipgraph.graphmodel", "stipgraph.graphmodel.train", "support.mutate"} <= found
+    source.write_text("def f():\n    from stipgraph.graphmodel.training import train\n    import support.mutate\n")
+    found = imports_of(source, {"stipgraph.graphmodel.training.train"})
+    assert {"stipgraph.graphmodel.training", "stipgraph.graphmodel.training.train", "support.mutate"} <= found
+    assert room_of("stipgraph.graphmodel.training.train") > room_of("stipgraph.graphmodel.settings.options")

@@ -14,8 +14,8 @@ from stipgraph.cli import main
 from stipgraph.datasets import jaad, synth
 from stipgraph.errors import InputError
 from stipgraph.extract.video import iter_frames
-from stipgraph.graphmodel import train
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.online import OnlinePredictor
 
 torch.set_num_threads(1)

@@ -14,11 +14,11 @@ from click.testing import CliRunner
 
 from stipgraph.cli import main
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import train
-from stipgraph.graphmodel.config import CrossingTrainConfig
-from stipgraph.graphmodel.cv import CV_CONFIG_FILE, OOF_FILE, CVConfig, run_cv
-from stipgraph.graphmodel.models.config import SIZE_FIELDS, ModelConfig
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.training import train
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig
+from stipgraph.graphmodel.experiments.cv import CV_CONFIG_FILE, OOF_FILE, CVConfig, run_cv
+from stipgraph.graphmodel.settings.model import SIZE_FIELDS, ModelConfig
+from stipgraph.graphmodel.settings.options import train_config
 
 FAST = ["--obs", "10", "--horizon", "6", "--epochs", "1", "--batch-size", "16"]
 """Small windows and one epoch, so a run that is let through is short."""

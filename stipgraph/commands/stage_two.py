@@ -9,7 +9,7 @@ import click
 
 from stipgraph.commands.common import check_outputs, format_metrics, guarded
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.registry import help_text
+from stipgraph.graphmodel.settings.registry import help_text
 
 
 def _settings_options(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -128,9 +128,9 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
     `--batch-size` stays the windows per step over all of them; rank 0 writes the run folder.
     """
     check_outputs(folders=[options["out"]])
-    from stipgraph.graphmodel import distributed
-    from stipgraph.graphmodel import train as training
-    from stipgraph.graphmodel.options import train_config, train_config_from_cv
+    from stipgraph.graphmodel.training import distributed
+    from stipgraph.graphmodel.training import train as training
+    from stipgraph.graphmodel.settings.options import train_config, train_config_from_cv
 
     if options.get("train_splits"):
         options["train_splits"] = tuple(options["train_splits"].split(","))
@@ -173,8 +173,8 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
     the onset and already-crossing windows apart. Run again to resume after an interruption.
     """
     check_outputs(files=[json_out], folders=[out or Path(json_out).with_suffix(".folds")])
-    from stipgraph.graphmodel.cv import CVConfig, run_cv
-    from stipgraph.graphmodel.options import train_config
+    from stipgraph.graphmodel.experiments.cv import CVConfig, run_cv
+    from stipgraph.graphmodel.settings.options import train_config
 
     _refuse_horizon_of_benchmark(options)
     settings = train_config(overrides, TRAIN_FLAGS, out=out or Path(json_out).with_suffix(".folds"),
@@ -204,7 +204,7 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
     model is shown ahead.
     """
     check_outputs(files=[json_out])
-    from stipgraph.graphmodel import compare as comparison
+    from stipgraph.graphmodel.experiments import compare as comparison
     from stipgraph.io import write_json_atomic
 
     one, two = comparison.load_pooled(first), comparison.load_pooled(second)
@@ -234,8 +234,8 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""
     check_outputs(files=[options.get("json_out"), options.get("reliability_out")])
-    from stipgraph.graphmodel import evaluate as evaluation
-    from stipgraph.graphmodel.config import EvalConfig
+    from stipgraph.graphmodel.evaluation import evaluate as evaluation
+    from stipgraph.graphmodel.settings.config import EvalConfig
 
     result = evaluation.run(EvalConfig(**{key: value for key, value in options.items() if value is not None}))
     click.echo(format_metrics(result))
@@ -260,7 +260,7 @@ def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: in
     this cache; each weighs the same, so nothing is tuned on the split scored.
     """
     check_outputs(files=[json_out])
-    from stipgraph.graphmodel.ensemble import run_ensemble
+    from stipgraph.graphmodel.evaluation.ensemble import run_ensemble
 
     result = run_ensemble(cache, list(checkpoints), split=split, horizon=horizon, json_out=json_out)
     click.echo(f"members: {', '.join(result['members'])}")

@@ -22,9 +22,9 @@ import torch
 from stipgraph.cache.reader import open_cache
 from stipgraph.cache.spatial import context_spatial_vectors
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import rundir
-from stipgraph.graphmodel.calibrate import apply_temperature
-from stipgraph.graphmodel.evaluate import current_calibration
+from stipgraph.graphmodel.training import rundir
+from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+from stipgraph.graphmodel.evaluation.evaluate import current_calibration
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
 from stipgraph.online.geometry import GeometryFeatures
 from stipgraph.online.inputs import FrameFeatures, FrameObject, Pedestrian, Prediction, check_pedestrians

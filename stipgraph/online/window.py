@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from stipgraph.cache.spatial import context_spatial_vectors
-from stipgraph.graphmodel.rundir import LoadedRun
+from stipgraph.graphmodel.training.rundir import LoadedRun
 from stipgraph.graphmodel.tasks.crossing_samples import SampleSet, TrackSamples
 from stipgraph.online.inputs import FrameFeatures
 from stipgraph.protocols import AUX_NAMES

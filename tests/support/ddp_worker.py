@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import distributed
+from stipgraph.graphmodel.training import distributed
 
 
 class Values:

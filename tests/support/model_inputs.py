@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from stipgraph.graphmodel.models.config import ModelConfig
+from stipgraph.graphmodel.settings.model import ModelConfig
 
 
 def random_model_inputs(batch: int = 3, frames: int = 5, n_objects: int = 4, dims=(6, 4, 5), seed: int = 0,
@@ -42,7 +42,7 @@ def small_model_config(**kwargs) -> ModelConfig:
 
 def build_model(config: ModelConfig) -> torch.nn.Module:
     """The network the registry builds for `config.model`; a model that is not a network is a ValueError."""
-    from stipgraph.graphmodel import registry
+    from stipgraph.graphmodel.settings import registry
 
     spec = registry.get(config.model)
     if not spec.neural or spec.config is not ModelConfig:

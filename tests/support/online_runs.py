@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from stipgraph.cache.reader import open_cache
-from stipgraph.graphmodel import rundir, train
-from stipgraph.graphmodel.calibrate import apply_temperature
-from stipgraph.graphmodel.options import train_config
+from stipgraph.graphmodel.training import rundir, train
+from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+from stipgraph.graphmodel.settings.options import train_config
 from stipgraph.online import Pedestrian
 
 OBS, HORIZON = 10, 6

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from stipgraph.graphmodel.config import CrossingTrainConfig
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig
 from stipgraph.graphmodel.tasks.crossing import split_windows
 from stipgraph.graphmodel.tasks.crossing_samples import SampleSet
 
@@ -28,8 +28,8 @@ def samples_of(cache, split: str, protocol: str = "paper", obs: int | None = Non
 
 def probabilities_of(run_dir, samples, horizon: int | None = None):
     """(W, K) crossing probabilities of a trained run (neural or classical) on a sample set."""
-    from stipgraph.graphmodel.calibrate import apply_temperature
-    from stipgraph.graphmodel.rundir import load_run
+    from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+    from stipgraph.graphmodel.training.rundir import load_run
 
     run = load_run(run_dir)
     return apply_temperature(run.predict(samples, horizon or run.horizon)["future_logits"], 1.0)
@@ -40,7 +40,7 @@ def classical_probabilities(run_dir, samples, horizon: int | None = None):
     from pathlib import Path
 
     from stipgraph.graphmodel.models import classical
-    from stipgraph.graphmodel.rundir import load_estimator, read_run_config, run_paths
+    from stipgraph.graphmodel.training.rundir import load_estimator, read_run_config, run_paths
 
     folder, config_path = run_paths(Path(run_dir))
     fitted, _ = load_estimator(folder, read_run_config(config_path))

@@ -1,1 +1,1 @@
-"""The networks and fitted estimators of stage two; `graphmodel.registry` names them."""
+"""The networks and fitted estimators of stage two; `graphmodel.settings.registry` names them."""

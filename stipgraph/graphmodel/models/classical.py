@@ -27,7 +27,7 @@ mode; no label, track kind or track attribute is an input.
   videos.
 
 `fit` returns a plain dict (the config's fields and `estimator`: scikit-learn estimators, lists,
-dicts and numbers) that `graphmodel.rundir` stores in skops' safe format, never as a pickle.
+dicts and numbers) that `graphmodel.training.rundir` stores in skops' safe format, never as a pickle.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
-from stipgraph.graphmodel.config import config_from_dict, config_to_dict
+from stipgraph.graphmodel.settings.config import config_from_dict, config_to_dict
 
 VELOCITY_LAG_FRAMES = 5  # constant velocity: mean velocity over the last 5 frame steps
 MOTION_LAGS = (1, 3, 5, 10, 15)  # boosted: backward-difference lags in frames

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.models.config import ModelConfig
+from stipgraph.graphmodel.settings.model import ModelConfig
 from stipgraph.graphmodel.models.layers import (
     SWITCH_BIAS,
     StandardisedModel,

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.models.config import ModelConfig
+from stipgraph.graphmodel.settings.model import ModelConfig
 
 FEATURE_STATS = ("pedestrian", "context", "objects", "spatial", "context_spatial")
 """Inputs standardised inside the model by train-split mean/std buffers."""

@@ -20,8 +20,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.config import config_from_dict, config_to_dict
-from stipgraph.graphmodel.models.config import ADJACENCY_NORMS
+from stipgraph.graphmodel.settings.config import config_from_dict, config_to_dict
+from stipgraph.graphmodel.settings.model import ADJACENCY_NORMS
 from stipgraph.graphmodel.models.layers import normalise_adjacency
 
 LOCATION_OUTPUT_KEYS = ("frame_logits", "cumulative_logits", "edge_weights")

@@ -16,9 +16,9 @@ import torch
 from torch.nn import functional as F
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.calibrate import apply_temperature
-from stipgraph.graphmodel.config import CrossingTrainConfig, EvalConfig, aux_loss_weights
-from stipgraph.graphmodel.metrics import benchmark_metrics, paper_metrics
+from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig, EvalConfig, aux_loss_weights
+from stipgraph.graphmodel.scoring.metrics import benchmark_metrics, paper_metrics
 from stipgraph.graphmodel.models.layers import switching_branch_logits
 from stipgraph.graphmodel.tasks.crossing_samples import INPUT_KEYS, TARGET_KEYS, SampleSet
 from stipgraph.graphmodel.tasks.losses import masked_bce, positive_weight

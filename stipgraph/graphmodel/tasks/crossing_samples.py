@@ -19,6 +19,7 @@ import torch
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.cache.spatial import context_spatial_vectors
+from stipgraph.graphmodel.settings.config import RESIDENT_MB
 from stipgraph.graphmodel.tasks.statistics import RunningStats, mean_std
 from stipgraph.protocols import PROTOCOLS, Window, binarise_behaviour
 
@@ -183,9 +184,6 @@ class MemoryStore:
         """Nothing to close: no cache handle is held."""
 
 
-RESIDENT_MB = 1024.0
-"""Default memory budget for track arrays: a split whose tracks fit is held whole; a larger one
-streams from the cache through a bounded least-recently-used store (`SampleSet`)."""
 MEMORY_PER_STORED_BYTE = 1.5
 """Upper estimate of a loaded track's bytes per stored byte (context rows and int64 offsets added)."""
 CONTEXT_VIDEOS = 4

@@ -20,10 +20,10 @@ import numpy as np
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.calibrate import apply_temperature
-from stipgraph.graphmodel.config import EvalConfig, LocationTrainConfig
-from stipgraph.graphmodel.metrics import binary_metrics
-from stipgraph.graphmodel.tasks.location_windows import (
+from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+from stipgraph.graphmodel.settings.config import EvalConfig, LocationTrainConfig
+from stipgraph.graphmodel.scoring.metrics import binary_metrics
+from stipgraph.location_protocol import (
     LabelledTrack,
     LocationWindow,
     cumulative_targets,

@@ -18,10 +18,11 @@ import skops.io as skops_io
 import torch
 
 from stipgraph.errors import InputError, reason
-from stipgraph.graphmodel import engine, registry
-from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, logits_from_probabilities
+from stipgraph.graphmodel.training import engine
+from stipgraph.graphmodel.settings import registry
+from stipgraph.graphmodel.scoring.calibrate import CALIBRATION_FILE, logits_from_probabilities
 from stipgraph.graphmodel.models import classical
-from stipgraph.graphmodel.runlog import LOG_FILE, METRICS_FILE, TENSORBOARD_DIR
+from stipgraph.graphmodel.training.runlog import LOG_FILE, METRICS_FILE, TENSORBOARD_DIR
 from stipgraph.io import atomic_path, sha256_file, write_atomic
 
 CONFIG_FILE = "config.json"

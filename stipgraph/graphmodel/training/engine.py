@@ -10,7 +10,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from stipgraph.graphmodel.distributed import Shard
+from stipgraph.graphmodel.training.distributed import Shard
 
 Inputs = Callable[[dict[str, torch.Tensor], Any], dict[str, torch.Tensor]]
 """(batch, device) -> the model's input tensors: a task's `inputs`."""

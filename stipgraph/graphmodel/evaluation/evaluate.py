@@ -18,9 +18,9 @@ import torch
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import rundir
-from stipgraph.graphmodel.bootstrap import metric_intervals
-from stipgraph.graphmodel.calibrate import (
+from stipgraph.graphmodel.training import rundir
+from stipgraph.graphmodel.scoring.bootstrap import metric_intervals
+from stipgraph.graphmodel.scoring.calibrate import (
     CALIBRATION_FILE,
     RELIABILITY_BINS,
     apply_temperature,
@@ -28,9 +28,9 @@ from stipgraph.graphmodel.calibrate import (
     reliability_bins,
     run_calibration,
 )
-from stipgraph.graphmodel.config import SPLITS, EvalConfig
-from stipgraph.graphmodel.metrics import expected_calibration_error
-from stipgraph.graphmodel.report import reliability_diagram
+from stipgraph.graphmodel.settings.config import SPLITS, EvalConfig
+from stipgraph.graphmodel.scoring.metrics import expected_calibration_error
+from stipgraph.graphmodel.evaluation.report import reliability_diagram
 from stipgraph.io import write_json_atomic
 
 

@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from stipgraph.graphmodel.config import check_choice, check_positive, config_from_dict, config_to_dict
+from stipgraph.graphmodel.settings.config import check_choice, check_positive, config_from_dict, config_to_dict
 from stipgraph.protocols import AUX_NAMES
 
 GRAPH_TYPES = ("star", "fully_connected")

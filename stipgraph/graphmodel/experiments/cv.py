@@ -10,7 +10,7 @@ finished fold leaves its predictions in `<out>/r<repeat>_f<fold>/oof.npz`; a kil
 same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next; one with
 other options is refused once a fold is finished, and replaces the folder while none is. The settings are
 checked (the model config built as each fold builds it) before anything is written. The pooled scored
-arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.compare`).
+arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.experiments.compare`).
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ from tqdm import tqdm
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import distributed, rundir, train
-from stipgraph.graphmodel.bootstrap import DRAWS, combine, metric_replicates, summarise
-from stipgraph.graphmodel.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
-from stipgraph.graphmodel.config import LABELLED_SPLITS, TrainConfig
+from stipgraph.graphmodel.training import distributed, rundir, train
+from stipgraph.graphmodel.scoring.bootstrap import DRAWS, combine, metric_replicates, summarise
+from stipgraph.graphmodel.scoring.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
+from stipgraph.graphmodel.settings.config import LABELLED_SPLITS, TrainConfig
 from stipgraph.io import canonical_json, write_atomic, write_json_atomic
 
 CV_CONFIG_FILE = "cv_config.json"

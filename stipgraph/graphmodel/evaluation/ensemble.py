@@ -16,11 +16,10 @@ import torch
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import rundir
-from stipgraph.graphmodel.config import SPLITS
-from stipgraph.graphmodel.evaluate import check_cache_identity
+from stipgraph.graphmodel.training import rundir
+from stipgraph.graphmodel.settings.config import RESIDENT_MB, SPLITS
+from stipgraph.graphmodel.evaluation.evaluate import check_cache_identity
 from stipgraph.graphmodel.tasks.crossing import CROSSING, split_metrics
-from stipgraph.graphmodel.tasks.crossing_samples import RESIDENT_MB
 from stipgraph.io import write_json_atomic
 
 SHARED_SETTINGS = ("protocol", "subset", "obs_frames", "stride_frames")

@@ -36,7 +36,7 @@ class ModelSpec:
     name: str
     task_name: str  # a key of TASKS
     kind: str  # NEURAL | CLASSICAL
-    config_path: str  # its config class (settable fields: models.config.settable_fields)
+    config_path: str  # its config class (settable fields: settings.model.settable_fields)
     build_path: str | None  # neural: the network class, built from its config
     summary: str
 
@@ -58,14 +58,15 @@ class ModelSpec:
 
 
 _M = "stipgraph.graphmodel.models."
+_SETTINGS = "stipgraph.graphmodel.settings.model:ModelConfig"
 MODELS: dict[str, ModelSpec] = {spec.name: spec for spec in (
-    ModelSpec("graph", "crossing", NEURAL, _M + "config:ModelConfig", _M + "graph:GraphIntentModel",
+    ModelSpec("graph", "crossing", NEURAL, _SETTINGS, _M + "graph:GraphIntentModel",
               "the paper's pedestrian-centric graph, graph convolution + GRUs (the default)"),
-    ModelSpec("concat", "crossing", NEURAL, _M + "config:ModelConfig", _M + "graph:GraphIntentModel",
+    ModelSpec("concat", "crossing", NEURAL, _SETTINGS, _M + "graph:GraphIntentModel",
               "the paper's concat baseline, pooled objects beside the context node, no graph"),
-    ModelSpec("gru_boxes", "crossing", NEURAL, _M + "config:ModelConfig", _M + "sequence:BoxGRUModel",
+    ModelSpec("gru_boxes", "crossing", NEURAL, _SETTINGS, _M + "sequence:BoxGRUModel",
               "a GRU on the pedestrian's box features"),
-    ModelSpec("cnn1d", "crossing", NEURAL, _M + "config:ModelConfig", _M + "sequence:TemporalCNNModel",
+    ModelSpec("cnn1d", "crossing", NEURAL, _SETTINGS, _M + "sequence:TemporalCNNModel",
               "causal dilated 1D convolutions"),
     ModelSpec("constant_velocity", "crossing", CLASSICAL, _M + "classical:ClassicalConfig", None,
               "the box extrapolated at its velocity, classified by a logistic regression"),

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from stipgraph.errors import InputError, reason
-from stipgraph.graphmodel.bootstrap import DRAWS, combine, differences, metric_replicates, summarise
-from stipgraph.graphmodel.cv import POOLED_FILE
+from stipgraph.graphmodel.scoring.bootstrap import DRAWS, combine, differences, metric_replicates, summarise
+from stipgraph.graphmodel.experiments.cv import POOLED_FILE
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.metrics import expected_calibration_error
+from stipgraph.graphmodel.scoring.metrics import expected_calibration_error
 
 CALIBRATION_FILE = "calibration.json"
 TEMPERATURE_BOUNDS = (0.05, 20.0)

@@ -10,10 +10,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from stipgraph.graphmodel.tasks.crossing_samples import RESIDENT_MB
-from stipgraph.graphmodel.tasks.location_windows import DEFAULT_TRAPEZOID, trapezoid_polygon
+from stipgraph.location_protocol import DEFAULT_TRAPEZOID, trapezoid_polygon
 from stipgraph.protocols import AUX_NAMES, PROTOCOLS, SUBSETS
 
+RESIDENT_MB = 1024.0
+"""Default memory budget for track arrays: a split whose tracks fit is held whole; a larger one
+streams from the cache through a bounded least-recently-used store (`SampleSet`)."""
 SPLITS = ("train", "val", "test")
 LABELLED_SPLITS = ("train", "val")
 """The splits training may read: train for fitting, val for selection (or both for fitting)."""

@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import registry
-from stipgraph.graphmodel.config import TrainConfig
-from stipgraph.graphmodel.models.config import settable_fields
-from stipgraph.graphmodel.recipes import applicable, recipe_settings
-from stipgraph.graphmodel.tasks.location_windows import parse_trapezoid
+from stipgraph.graphmodel.settings import registry
+from stipgraph.graphmodel.settings.config import TrainConfig
+from stipgraph.graphmodel.settings.model import settable_fields
+from stipgraph.graphmodel.settings.recipes import applicable, recipe_settings
+from stipgraph.location_protocol import parse_trapezoid
 
 NOT_SETTABLE = frozenset({"cache", "out", "resume", "progress", "model", "architecture"})
 """Training fields `--set` may not change (they have options of their own or are not settings)."""

@@ -39,16 +39,17 @@ from tqdm import tqdm
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
-from stipgraph.graphmodel import distributed, engine, registry, rundir
-from stipgraph.graphmodel.calibrate import CALIBRATION_FILE, run_calibration
-from stipgraph.graphmodel.config import TrainConfig
+from stipgraph.graphmodel.training import distributed, engine, rundir
+from stipgraph.graphmodel.settings import registry
+from stipgraph.graphmodel.scoring.calibrate import CALIBRATION_FILE, run_calibration
+from stipgraph.graphmodel.settings.config import TrainConfig
 from stipgraph.graphmodel.models import classical
-from stipgraph.graphmodel.models.config import architecture_config
+from stipgraph.graphmodel.settings.model import architecture_config
 from stipgraph.graphmodel.models.summary import SUMMARY_DIM, window_summary
-from stipgraph.graphmodel.options import read_cv
-from stipgraph.graphmodel.run_replace import replacing, waiting
-from stipgraph.graphmodel.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE, RUN_FILES
-from stipgraph.graphmodel.runlog import (
+from stipgraph.graphmodel.settings.options import read_cv
+from stipgraph.graphmodel.training.run_replace import replacing, waiting
+from stipgraph.graphmodel.training.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE, RUN_FILES
+from stipgraph.graphmodel.training.runlog import (
     LOG_FILE,
     METRICS_FILE,
     TENSORBOARD_DIR,
@@ -57,7 +58,7 @@ from stipgraph.graphmodel.runlog import (
     metric_columns,
     write_metrics,
 )
-from stipgraph.graphmodel.runlog import format_value as _fmt
+from stipgraph.graphmodel.training.runlog import format_value as _fmt
 from stipgraph.graphmodel.tasks.statistics import RunningStats
 from stipgraph.io import sha256_file, write_json_atomic
 

@@ -1,0 +1,1 @@
+"""Evaluation: a run and a cache -> metrics, ensembles of runs, and figures."""

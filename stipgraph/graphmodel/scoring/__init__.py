@@ -1,0 +1,1 @@
+"""Metrics, calibration and bootstrap intervals: labels and probabilities -> numbers."""
