@@ -8,9 +8,10 @@ from click.testing import CliRunner
 
 from stipgraph.cli import main
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.settings.config import CrossingTrainConfig
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig, choices_of
+from stipgraph.graphmodel.settings.model import ModelConfig
 from stipgraph.graphmodel.settings.options import train_config
-from stipgraph.graphmodel.settings.recipes import RECIPES, recipe_settings
+from stipgraph.graphmodel.settings.recipes import RECIPES, REQUIRES, recipe_settings
 
 
 def test_cv_recipe_fills_only_what_is_not_given():
@@ -45,3 +46,18 @@ def test_paper_recipe_and_other_models_keep_the_defaults():
 def test_train_help_names_the_recipes():
     result = CliRunner().invoke(main, ["train", "--help"])
     assert result.exit_code == 0 and "--recipe [cv|paper]" in result.output
+
+
+@pytest.mark.parametrize("name", sorted(REQUIRES))
+def test_each_requires_rule_is_what_model_config_itself_refuses(name):
+    """A recipe setting's REQUIRES holds exactly where ModelConfig accepts the setting: with every required value
+    it is accepted, and with any one of them changed ModelConfig refuses it."""
+    base = dict(pedestrian_dim=4, context_dim=3, object_dim=9, **{name: True})
+    needs = REQUIRES[name]
+    ModelConfig(**base, **needs)
+    for key, wanted in needs.items():
+        others = [value for value in (choices_of(ModelConfig, key) or (True, False)) if value != wanted]
+        assert others, key
+        for other in others:
+            with pytest.raises(ValueError):
+                ModelConfig(**base, **{**needs, key: other})

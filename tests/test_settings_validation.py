@@ -17,7 +17,8 @@ from stipgraph.errors import InputError
 from stipgraph.graphmodel.training import train
 from stipgraph.graphmodel.settings.config import CrossingTrainConfig
 from stipgraph.graphmodel.experiments.cv import CV_CONFIG_FILE, OOF_FILE, CVConfig, run_cv
-from stipgraph.graphmodel.settings.model import SIZE_FIELDS, ModelConfig
+from stipgraph.graphmodel.settings.config import SIZE, fields_with
+from stipgraph.graphmodel.settings.model import ModelConfig
 from stipgraph.graphmodel.settings.options import train_config
 
 FAST = ["--obs", "10", "--horizon", "6", "--epochs", "1", "--batch-size", "16"]
@@ -81,7 +82,7 @@ def test_cuda_where_there_is_none_is_one_line_saying_so(tiny_cache, tmp_path, mo
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name", SIZE_FIELDS)
+@pytest.mark.parametrize("name", fields_with(ModelConfig, SIZE))
 @pytest.mark.parametrize("value", [0, -1, 2.5, True])
 def test_model_config_refuses_a_size_that_is_not_a_positive_whole_number(name, value):
     with pytest.raises(ValueError, match=f"^{name} must be a positive whole number"):

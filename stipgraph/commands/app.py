@@ -8,13 +8,14 @@ from typing import Any
 import click
 
 from stipgraph.commands.common import check_outputs, guarded
+from stipgraph.datasets.registry import DATASETS
 from stipgraph.errors import InputError
 
 
 @click.command()
 @click.option("--checkpoint", type=click.Path(path_type=Path), required=True, help="Run folder written by train.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="The video to write (OUT.mp4).")
-@click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), default=None,
+@click.option("--dataset", type=click.Choice(DATASETS), default=None,
               help="Dataset format of ROOT (with --root and --video).")
 @click.option("--root", type=click.Path(path_type=Path), default=None, help="Dataset root folder.")
 @click.option("--video", "video_id", default=None, help="Video id in ROOT, e.g. video_0001.")

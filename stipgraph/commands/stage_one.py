@@ -9,11 +9,13 @@ from typing import Any
 import click
 
 from stipgraph.commands.common import check_outputs, guarded
+from stipgraph.datasets.registry import DATASETS
 from stipgraph.errors import InputError
+from stipgraph.extract.choices import MODES, SEGMENTERS
 
 
 @click.command()
-@click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), required=True, help="Dataset format of ROOT.")
+@click.option("--dataset", type=click.Choice(DATASETS), required=True, help="Dataset format of ROOT.")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help="Dataset root folder (or --sample when you have none).")
 @click.option("--sample", is_flag=True,
@@ -22,7 +24,7 @@ from stipgraph.errors import InputError
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Cache to write (X.h5, plus X.parquet).")
 @click.option(
     "--mode",
-    type=click.Choice(["geometry", "visual"]),
+    type=click.Choice(MODES),
     default="geometry",
     show_default=True,
     help="geometry: from annotations alone; visual: from video frames.",
@@ -41,7 +43,7 @@ from stipgraph.errors import InputError
 @click.option("--weights", type=click.Path(path_type=Path), default=None, metavar="FILE",
               help="[visual] The ImageNet weights file resnet18-f37072fd.pth [default: "
                    "$TORCH_HOME/hub/checkpoints/resnet18-f37072fd.pth].")
-@click.option("--segmenter", type=click.Choice(["gt", "maskrcnn", "stip"]), default=None,
+@click.option("--segmenter", type=click.Choice(SEGMENTERS), default=None,
               help="[visual] Objects of interest: gt (annotated boxes as masks), maskrcnn (COCO Mask R-CNN, "
                    "see --segmenter-weights) or stip (STIP's instance mask files).  [default: gt]")
 @click.option("--segmenter-weights", type=click.Path(path_type=Path), default=None, metavar="FILE",
@@ -115,7 +117,7 @@ def features(
 
 
 @click.command()
-@click.option("--dataset", type=click.Choice(["jaad", "stip", "pie"]), required=True)
+@click.option("--dataset", type=click.Choice(DATASETS), required=True)
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root with videos.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (writes encoders.pt).")
 @click.option("--epochs", type=click.IntRange(1), default=1, show_default=True)
@@ -132,7 +134,7 @@ def features(
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="ImageNet ResNet-18 weights file [default: the torch hub cache, downloaded there when missing].")
 @click.option("--offline", is_flag=True, help="Never download weights (as STIPGRAPH_OFFLINE=1).")
-@click.option("--segmenter", type=click.Choice(["gt", "maskrcnn", "stip"]), default="gt", show_default=True)
+@click.option("--segmenter", type=click.Choice(SEGMENTERS), default="gt", show_default=True)
 @click.option("--segmenter-weights", type=click.Path(path_type=Path), default=None)
 @click.option("--max-windows", type=click.IntRange(1), default=None, help="Windows per split and epoch.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -179,7 +181,7 @@ def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
 
 
 @click.command()
-@click.option("--format", "dataset_format", type=click.Choice(["jaad", "stip", "pie"]), required=True,
+@click.option("--format", "dataset_format", type=click.Choice(DATASETS), required=True,
               help="On-disk format to write.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset root to create.")
 @click.option("--videos", type=click.IntRange(1), default=4, show_default=True)

@@ -9,46 +9,91 @@ import click
 
 from stipgraph.commands.common import check_outputs, format_metrics, guarded
 from stipgraph.errors import InputError
+from stipgraph.graphmodel.settings.config import (
+    DEFAULT_OBS_FRAMES,
+    FINAL_RUN,
+    LABELLED_SPLITS,
+    SPLITS,
+    CrossingTrainConfig,
+    CVConfig,
+    EvalConfig,
+    choices_of,
+    default_of,
+    fields_with,
+)
+from stipgraph.graphmodel.settings.model import ModelConfig
+from stipgraph.graphmodel.settings.recipes import DEFAULT_RECIPE, RECIPES
 from stipgraph.graphmodel.settings.registry import help_text
+from stipgraph.protocols import PROTOCOLS, SUBSETS
+
+
+def _text(value: Any) -> str:
+    """A default as the help shows it: 1024.0 as 1024, a tuple as comma-separated values."""
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    return str(value)
+
+
+def _default(cls: type, name: str) -> str:
+    """`[default: X]`, X the config class's own default of field `name`."""
+    return f"[default: {_text(default_of(cls, name))}]"
+
+
+def _obs_default() -> str:
+    """The observed frames each protocol takes when none is given, e.g. `30 paper and location, 16 benchmark`."""
+    by_value: dict[int, list[str]] = {}
+    for protocol, frames in DEFAULT_OBS_FRAMES.items():
+        by_value.setdefault(frames, []).append(protocol)
+    return ", ".join(f"{frames} {' and '.join(names)}" for frames, names in by_value.items())
 
 
 def _settings_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """The model and training settings `train` and `cv` share."""
+    """The model and training settings `train` and `cv` share; their choices and defaults are the configs' own."""
+    crossing, model = CrossingTrainConfig, ModelConfig
+    recipe_epochs = RECIPES[DEFAULT_RECIPE]["graph"]["paper"]["epochs"]
     options = [
         click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5)."),
-        click.option("--model", default="graph", show_default=True, help=help_text() + "."),
-        click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default=None,
-                     help="Crossing models: the paper's windows or the PedestrianActionBenchmark's [default: paper]."),
-        click.option("--subset", type=click.Choice(["beh", "all"]), default=None,
-                     help="Benchmark sample set: behaviour tracks, or with bystanders [default: beh]."),
+        click.option("--model", default=default_of(crossing, "model"), show_default=True, help=help_text() + "."),
+        click.option("--protocol", type=click.Choice(choices_of(crossing, "protocol")), default=None,
+                     help="Crossing models: the paper's windows or the PedestrianActionBenchmark's "
+                          f"{_default(crossing, 'protocol')}."),
+        click.option("--subset", type=click.Choice(choices_of(crossing, "subset")), default=None,
+                     help=f"Benchmark sample set: behaviour tracks, or with bystanders {_default(crossing, 'subset')}."),
         click.option("--obs", "obs_frames", type=click.IntRange(1), default=None,
-                     help="Observed frames T [default: 30 paper and location, 16 benchmark]."),
-        click.option("--horizon", "horizon_frames", type=click.IntRange(1), default=30, show_default=True,
+                     help=f"Observed frames T [default: {_obs_default()}]."),
+        click.option("--horizon", "horizon_frames", type=click.IntRange(1),
+                     default=default_of(crossing, "horizon_frames"), show_default=True,
                      help="Future frames K to predict (paper protocol, location)."),
-        click.option("--stride", "stride_frames", type=click.IntRange(1), default=10, show_default=True,
-                     help="Window stride in frames (paper protocol, location)."),
+        click.option("--stride", "stride_frames", type=click.IntRange(1), default=default_of(crossing, "stride_frames"),
+                     show_default=True, help="Window stride in frames (paper protocol, location)."),
         click.option("--epochs", type=click.IntRange(1), default=None,
-                     help="Training epochs [default: the recipe's (the graph model, paper protocol: 8), else 15]."),
-        click.option("--seed", type=int, default=0, show_default=True),
-        click.option("--lr", type=float, default=None, help="Learning rate [default: 1e-3]."),
+                     help=f"Training epochs [default: the recipe's (the graph model, paper protocol: {recipe_epochs}), "
+                          f"else {default_of(crossing, 'epochs')}]."),
+        click.option("--seed", type=int, default=default_of(crossing, "seed"), show_default=True),
+        click.option("--lr", type=float, default=None, help=f"Learning rate {_default(crossing, 'lr')}."),
         click.option("--patience", type=click.IntRange(0), default=None,
-                     help="Stop after this many epochs without a better val score (0: never) [default: 5]."),
-        click.option("--lr-schedule", type=click.Choice(["cosine", "plateau", "none"]), default=None,
+                     help="Stop after this many epochs without a better val score (0: never) "
+                          f"{_default(crossing, 'patience')}."),
+        click.option("--lr-schedule", type=click.Choice(choices_of(crossing, "lr_schedule")), default=None,
                      help="cosine: anneal over --epochs; plateau: halve on a 2-epoch val-loss plateau; "
-                          "none: constant [default: cosine]."),
+                          f"none: constant {_default(crossing, 'lr_schedule')}."),
         click.option("--init", type=click.Path(path_type=Path), default=None,
                      help="Initialise from a trained run (the paper's recipe: a concat run, then the graph)."),
         click.option("--graph-layers", type=click.IntRange(0, 8), default=None,
-                     help="Graph-convolution layers (0: none) [default: 2]."),
-        click.option("--adjacency-norm", type=click.Choice(["row", "none"]), default=None,
-                     help="row: each row of the adjacency sums to 1; none: raw edge weights [default: row]."),
-        click.option("--features", type=click.Choice(["pedestrian_only", "with_context", "with_object_class"]),
-                     default=None, help="Node features the crossing networks see [default: with_context]."),
-        click.option("--batch-size", type=click.IntRange(1), default=None, help="Windows per batch [default: 64]."),
+                     help=f"Graph-convolution layers (0: none) {_default(model, 'graph_layers')}."),
+        click.option("--adjacency-norm", type=click.Choice(choices_of(model, "adjacency_norm")), default=None,
+                     help="row: each row of the adjacency sums to 1; none: raw edge weights "
+                          f"{_default(model, 'adjacency_norm')}."),
+        click.option("--features", type=click.Choice(choices_of(model, "features")), default=None,
+                     help=f"Node features the crossing networks see {_default(model, 'features')}."),
+        click.option("--batch-size", type=click.IntRange(1), default=None,
+                     help=f"Windows per batch {_default(crossing, 'batch_size')}."),
         click.option("--resident-mb", type=click.FloatRange(0), default=None,
                      help="Hold a split's track arrays in memory when they fit in this many MB, else stream "
-                          "them from the cache within it (0: always hold) [default: 1024]."),
-        click.option("--recipe", type=click.Choice(["cv", "paper"]), default="cv", show_default=True,
+                          f"them from the cache within it (0: always hold) {_default(crossing, 'resident_mb')}."),
+        click.option("--recipe", type=click.Choice(tuple(RECIPES)), default=DEFAULT_RECIPE, show_default=True,
                      help="Settings not given otherwise: cv, those chosen by cross-validation for the model and "
                           "protocol (docs/results.md; the graph model's switching head, motion inputs and "
                           "regularisation); paper, the paper's network as published."),
@@ -71,9 +116,9 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder to write."),
         click.option("--resume", is_flag=True, default=None,
                      help="Continue RUN/last.pt of an interrupted run (same options); starts afresh if none."),
-        click.option("--train-splits", type=click.Choice(["train", "train,val"]), default=None,
+        click.option("--train-splits", type=click.Choice(("train", ",".join(LABELLED_SPLITS))), default=None,
                      help="Fit on train and select the epoch on val, or fit on train and val with nothing to select "
-                          "on (every epoch runs, the last is kept) [default: train]."),
+                          f"on (every epoch runs, the last is kept) {_default(CrossingTrainConfig, 'train_splits')}."),
         click.option("--from-cv", type=click.Path(path_type=Path), default=None, metavar="CV.json",
                      help="Train the final model of a cross-validation on train and val: every setting and the "
                           "temperature come from this `stipgraph cv --json` file (give only --cache, --out, --seed)."),
@@ -81,15 +126,6 @@ def _train_options(command: Callable[..., Any]) -> Callable[..., Any]:
     for option in reversed(options):
         command = option(command)
     return _settings_options(command)
-
-
-TRAIN_FLAGS = {"protocol": "--protocol", "subset": "--subset", "obs_frames": "--obs", "horizon_frames": "--horizon",
-               "stride_frames": "--stride", "graph_layers": "--graph-layers", "adjacency_norm": "--adjacency-norm",
-               "features": "--features", "trapezoid": "--trapezoid", "batch_size": "--batch-size",
-               "resident_mb": "--resident-mb", "patience": "--patience", "lr_schedule": "--lr-schedule",
-               "init": "--init", "lr": "--lr", "epochs": "--epochs", "seed": "--seed",
-               "train_splits": "--train-splits"}
-"""Option names -> their flags, for one-line errors about an option a model does not have or is given twice."""
 
 
 def _flags() -> dict[str, str]:
@@ -136,13 +172,14 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
         options["train_splits"] = tuple(options["train_splits"].split(","))
     if from_cv is not None:
         context = click.get_current_context()
-        given = sorted(name for name in context.params if name not in ("cache", "out", "seed", "from_cv", "resume")
+        beside = {*fields_with(CrossingTrainConfig, FINAL_RUN), "from_cv"}
+        given = sorted(name for name in context.params if name not in beside
                        and context.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE)
         config = train_config_from_cv(from_cv, given, _flags(), cache=options["cache"], out=options["out"],
                                       seed=options["seed"], resume=options.get("resume"))
     else:
         _refuse_horizon_of_benchmark(options)
-        config = train_config(overrides, TRAIN_FLAGS, **_without_defaults_set(options, overrides))
+        config = train_config(overrides, _flags(), **_without_defaults_set(options, overrides))
     result = training.run(config)
     if result.get("skipped"):  # a classical model under torchrun, on a rank other than 0
         click.echo(result["skipped"], err=True)
@@ -155,11 +192,12 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
 @click.option("--json", "json_out", type=click.Path(path_type=Path), required=True, help="Write the results here.")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Folder of the fold runs [default: beside --json, CV.folds/].")
-@click.option("--folds", type=click.IntRange(2), default=5, show_default=True)
-@click.option("--repeats", type=click.IntRange(1), default=1, show_default=True,
+@click.option("--folds", type=click.IntRange(2), default=default_of(CVConfig, "folds"), show_default=True)
+@click.option("--repeats", type=click.IntRange(1), default=default_of(CVConfig, "repeats"), show_default=True,
               help="Cross-validations with other fold seeds, pooled.")
-@click.option("--fold-seed", type=int, default=0, show_default=True, help="Seed of the first repeat's folds.")
-@click.option("--bootstrap", type=click.IntRange(0), default=1000, show_default=True,
+@click.option("--fold-seed", type=int, default=default_of(CVConfig, "fold_seed"), show_default=True,
+              help="Seed of the first repeat's folds.")
+@click.option("--bootstrap", type=click.IntRange(0), default=default_of(CVConfig, "bootstrap"), show_default=True,
               help="Draws of the video bootstrap behind each interval.")
 @click.option("--no-progress", is_flag=True, help="Hide the per-fold progress bar.")
 @guarded
@@ -173,11 +211,11 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
     the onset and already-crossing windows apart. Run again to resume after an interruption.
     """
     check_outputs(files=[json_out], folders=[out or Path(json_out).with_suffix(".folds")])
-    from stipgraph.graphmodel.experiments.cv import CVConfig, run_cv
+    from stipgraph.graphmodel.experiments.cv import run_cv
     from stipgraph.graphmodel.settings.options import train_config
 
     _refuse_horizon_of_benchmark(options)
-    settings = train_config(overrides, TRAIN_FLAGS, out=out or Path(json_out).with_suffix(".folds"),
+    settings = train_config(overrides, _flags(), out=out or Path(json_out).with_suffix(".folds"),
                             **_without_defaults_set(options, overrides))
     config = CVConfig(train=settings, json_out=json_out, out=out, folds=folds, repeats=repeats,
                       fold_seed=fold_seed, bootstrap=bootstrap, progress=not no_progress)
@@ -218,18 +256,20 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
 @click.command("eval")
 @click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5).")
 @click.option("--checkpoint", type=click.Path(path_type=Path), required=True, help="Run folder written by train.")
-@click.option("--split", type=click.Choice(["train", "val", "test"]), default="val", show_default=True)
+@click.option("--split", type=click.Choice(SPLITS), default=default_of(EvalConfig, "split"), show_default=True)
 @click.option("--horizon", "horizon_frames", type=click.IntRange(1), default=None,
               help="Future frames to score [default: the model's].")
-@click.option("--protocol", type=click.Choice(["paper", "benchmark"]), default=None, help="[default: the run's]")
-@click.option("--subset", type=click.Choice(["beh", "all"]), default=None, help="[default: the run's]")
+@click.option("--protocol", type=click.Choice(PROTOCOLS), default=None, help="[default: the run's]")
+@click.option("--subset", type=click.Choice(SUBSETS), default=None, help="[default: the run's]")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the metrics here.")
 @click.option("--reliability", "reliability_out", type=click.Path(path_type=Path), default=None,
               help="Write a reliability diagram (before/after temperature scaling fitted on val) as PNG.")
 @click.option("--resident-mb", type=click.FloatRange(0), default=None,
-              help="Memory budget for track arrays; larger splits stream from the cache [default: 1024].")
+              help="Memory budget for track arrays; larger splits stream from the cache "
+                   f"{_default(EvalConfig, 'resident_mb')}.")
 @click.option("--bootstrap", type=click.IntRange(0), default=None,
-              help="Draws of the video bootstrap behind each 95% interval (0: no intervals) [default: 1000].")
+              help="Draws of the video bootstrap behind each 95% interval (0: no intervals) "
+                   f"{_default(EvalConfig, 'bootstrap')}.")
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""
@@ -247,7 +287,7 @@ def evaluate(**options: Any) -> None:
 @click.option("--cache", type=click.Path(path_type=Path), required=True, help="Feature cache (X.h5).")
 @click.option("--checkpoint", "checkpoints", type=click.Path(path_type=Path), multiple=True, required=True,
               help="A run folder written by train; give two or more.")
-@click.option("--split", type=click.Choice(["train", "val", "test"]), default="val", show_default=True)
+@click.option("--split", type=click.Choice(SPLITS), default=default_of(EvalConfig, "split"), show_default=True)
 @click.option("--horizon", "horizon", type=click.IntRange(1), default=None,
               help="Future frames to score [default: the shortest member's].")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), default=None, help="Write the metrics here.")

@@ -13,15 +13,13 @@ from stipgraph.cache.schema import SCHEMA_VERSION
 from stipgraph.cache.writer import FeatureMode
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.errors import InputError
+from stipgraph.extract.choices import MODES, SEGMENTERS
 from stipgraph.extract.masks import DEFAULT_PEDESTRIAN_MARGIN
 from stipgraph.io import canonical_json
 
-MODES = ("geometry", "visual")
 RANDOM_ENCODER_SEEDS = {"appearance": 0, "mask": 1}
 """Seeds of the two `random` encoders (test and benchmark runs; nothing to download)."""
 MIN_INPUT_SIZE = 32  # ResNet-18 downsamples by 32
-SEGMENTERS = ("gt", "maskrcnn", "stip")
-"""Segmenter names of visual mode: annotated boxes, COCO Mask R-CNN, STIP's instance files."""
 VISUAL_OPTIONS = (
     "encoder", "weights", "segmenter", "segmenter_weights", "input_size", "batch_size",
     "pedestrian_margin", "box_descriptors", "three_camera", "camera_views",

@@ -21,7 +21,6 @@ import re
 import shutil
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +31,9 @@ from tqdm import tqdm
 from stipgraph.cache.reader import open_cache
 from stipgraph.errors import InputError
 from stipgraph.graphmodel.training import distributed, rundir, train
-from stipgraph.graphmodel.scoring.bootstrap import DRAWS, combine, metric_replicates, summarise
+from stipgraph.graphmodel.scoring.bootstrap import combine, metric_replicates, summarise
 from stipgraph.graphmodel.scoring.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
-from stipgraph.graphmodel.settings.config import LABELLED_SPLITS, TrainConfig
+from stipgraph.graphmodel.settings.config import LABELLED_SPLITS, RUNTIME, CVConfig, TrainConfig, fields_with
 from stipgraph.io import canonical_json, write_atomic, write_json_atomic
 
 CV_CONFIG_FILE = "cv_config.json"
@@ -45,24 +44,6 @@ video and onset flag (what `stipgraph compare` pairs two cross-validations on)."
 FORMAT = 1
 FOLD_FOLDER = re.compile(r"r\d+_f\d+")
 """The name of a fold's folder under the cv's: `r<repeat>_f<fold>`."""
-
-
-@dataclass
-class CVConfig:
-    """`stipgraph cv`: the training config of every fold, the folds, and where results go."""
-
-    train: TrainConfig  # the model and its settings; its train_splits and videos are the cv's to set
-    json_out: Path
-    out: Path | None = None  # the fold runs; None: beside json_out, `<stem>.folds/`
-    folds: int = 5
-    repeats: int = 1
-    fold_seed: int = 0  # repeat r shuffles with fold_seed + r
-    bootstrap: int = DRAWS
-    progress: bool = True
-
-    @property
-    def folder(self) -> Path:
-        return Path(self.out) if self.out is not None else Path(self.json_out).with_suffix(".folds")
 
 
 def assign_folds(videos: np.ndarray, labels: np.ndarray, folds: int, seed: int) -> list[list[str]]:
@@ -82,7 +63,8 @@ def assign_folds(videos: np.ndarray, labels: np.ndarray, folds: int, seed: int) 
 
 def _identity(cfg: CVConfig, train_cfg: TrainConfig) -> dict[str, Any]:
     """What a resumed cv must share with the interrupted one."""
-    settings = {k: v for k, v in train_cfg.to_dict().items() if k not in train.RUNTIME_FIELDS}
+    runtime = set(fields_with(TrainConfig, RUNTIME))
+    settings = {k: v for k, v in train_cfg.to_dict().items() if k not in runtime}
     return {"format": FORMAT, "train": settings, "folds": cfg.folds, "repeats": cfg.repeats,
             "fold_seed": cfg.fold_seed}
 

@@ -42,7 +42,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
-from stipgraph.graphmodel.settings.config import config_from_dict, config_to_dict
+from stipgraph.graphmodel.settings.config import DERIVED, config_from_dict, config_to_dict, setting
 
 VELOCITY_LAG_FRAMES = 5  # constant velocity: mean velocity over the last 5 frame steps
 MOTION_LAGS = (1, 3, 5, 10, 15)  # boosted: backward-difference lags in frames
@@ -316,14 +316,11 @@ FEATURE_DESCRIPTIONS = {
 class ClassicalConfig:
     """A classical model of the crossing task: its registry name and the windows it was fitted on."""
 
-    model: str
-    protocol: str
-    horizon_frames: int
-    obs_frames: int
-    features: str = ""  # what the model reads, in words
-
-    DERIVED = ("model", "protocol", "horizon_frames", "obs_frames", "features")
-    """Every field comes from the run: constant_velocity and boosted have no settings of their own."""
+    model: str = setting(roles=(DERIVED,))  # every field comes from the run: constant_velocity and boosted
+    protocol: str = setting(roles=(DERIVED,))  # have no settings of their own
+    horizon_frames: int = setting(roles=(DERIVED,))
+    obs_frames: int = setting(roles=(DERIVED,))
+    features: str = setting("", roles=(DERIVED,))  # what the model reads, in words
 
     def __post_init__(self) -> None:
         self.features = self.features or FEATURE_DESCRIPTIONS.get(self.model, "")

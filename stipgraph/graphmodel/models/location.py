@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.settings.config import config_from_dict, config_to_dict
+from stipgraph.graphmodel.settings.config import DERIVED, config_from_dict, config_to_dict, setting
 from stipgraph.graphmodel.settings.model import ADJACENCY_NORMS
 from stipgraph.graphmodel.models.layers import normalise_adjacency
 
@@ -33,14 +33,14 @@ LOCATION_FEATURE_STATS = ("context", "nodes")
 class LocationModelConfig:
     """Everything `LocationGraphModel` needs to rebuild itself from a checkpoint."""
 
-    context_dim: int
-    node_dim: int
+    context_dim: int = setting(roles=(DERIVED,))
+    node_dim: int = setting(roles=(DERIVED,))
     hidden_size: int = 64  # node states, embeddings and every GRU
     edge_dim: int = 32  # E, the common space of f(centre) and g(node)
     graph_layers: int = 2
     shared_graph_weights: bool = True
     adjacency_norm: str = "row"  # row: D^-1 A; none: A as written
-    horizon_frames: int = 30  # K
+    horizon_frames: int = setting(30, roles=(DERIVED,))  # K
     dropout: float = 0.1
 
     def __post_init__(self) -> None:
@@ -50,9 +50,6 @@ class LocationModelConfig:
             raise ValueError(f"graph_layers must be in 0..8, not {self.graph_layers}")
         if min(self.context_dim, self.node_dim, self.hidden_size, self.edge_dim, self.horizon_frames) < 1:
             raise ValueError("dimensions and horizon_frames must be positive")
-
-    DERIVED = ("context_dim", "node_dim", "horizon_frames")
-    """Fields the run fills in (the sample set's dims, the horizon); the rest are settable."""
 
     @classmethod
     def for_run(cls, name: str, architecture: dict[str, Any], facts: dict[str, Any],

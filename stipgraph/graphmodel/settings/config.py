@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from stipgraph.graphmodel.scoring.bootstrap import DRAWS
 from stipgraph.location_protocol import DEFAULT_TRAPEZOID, trapezoid_polygon
 from stipgraph.protocols import AUX_NAMES, PROTOCOLS, SUBSETS
 
@@ -24,9 +25,58 @@ SWITCHING_LOSSES = ("mixed", "teacher")
 DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16, "location": 30}
 """Observed frames T when none is given, per protocol (the location task has its own protocol)."""
 
-_PATH_FIELDS = {"cache", "out", "checkpoint", "json_out", "init", "reliability_out", "from_cv"}
+RUNTIME = "runtime"
+"""Role of a field that says how a run is carried out, not what it learns: a resume may change it, and a
+cross-validation does not record it among the settings."""
+OPTION = "option"
+"""Role of a field given by a command-line option of its own (or not a setting at all), never by `--set`."""
+PATH = "path"
+"""Role of a filesystem path: a string in config.json, a `Path` in the config."""
+FINAL_RUN = "final_run"
+"""Role of a field the final run of a cross-validation (`train --from-cv`) may give beside it."""
+DERIVED = "derived"
+"""Role of a model config's field the run fills in from the data (dims, the registry name, the horizon)."""
+SIZE = "size"
+"""Role of a model config's size (units, layers, kernel frames, future steps): a positive whole number."""
+ROLES = (RUNTIME, OPTION, PATH, FINAL_RUN, DERIVED, SIZE)
 
 C = TypeVar("C")
+
+
+def setting(default: Any = dataclasses.MISSING, *, roles: tuple[str, ...] = (), choices: tuple[Any, ...] = (),
+            default_factory: Any = dataclasses.MISSING) -> Any:
+    """A config field with its roles (`ROLES`) and, where it takes one of a few values, its `choices`:
+    the one place the command line, `--set`, config.json and the checks read them from."""
+    unknown = sorted(set(roles) - set(ROLES))
+    if unknown:
+        raise ValueError(f"unknown field roles {unknown}")
+    metadata = {"roles": frozenset(roles), "choices": tuple(choices)}
+    return field(default=default, default_factory=default_factory, metadata=metadata)
+
+
+def fields_with(cls: type, role: str) -> tuple[str, ...]:
+    """The names of the fields of config class `cls` that have `role`, in field order."""
+    return tuple(f.name for f in dataclasses.fields(cls) if role in f.metadata.get("roles", ()))
+
+
+def choices_of(cls: type, name: str) -> tuple[Any, ...]:
+    """The values field `name` of `cls` may take (empty: any of its type)."""
+    return next(f.metadata.get("choices", ()) for f in dataclasses.fields(cls) if f.name == name)
+
+
+def default_of(cls: type, name: str) -> Any:
+    """The default of field `name` of `cls` (None where it has none)."""
+    found = next(f for f in dataclasses.fields(cls) if f.name == name)
+    if found.default is not dataclasses.MISSING:
+        return found.default
+    return None if found.default_factory is dataclasses.MISSING else found.default_factory()
+
+
+def check_choices(config: Any) -> None:
+    """ValueError naming the first field of `config` whose value is not one of its `choices`."""
+    for f in dataclasses.fields(config):
+        if f.metadata.get("choices"):
+            check_choice(f.name, getattr(config, f.name), f.metadata["choices"])
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
@@ -50,7 +100,7 @@ def config_from_dict(cls: type[C], data: dict[str, Any]) -> C:
         raise ValueError(f"unknown {cls.__name__} fields: {', '.join(unknown)}")
     kwargs = {}
     for name, value in data.items():
-        if name in _PATH_FIELDS and value is not None:
+        if PATH in names[name].metadata.get("roles", ()) and value is not None:
             value = Path(value)
         elif isinstance(value, list):
             value = tuple(value)
@@ -134,32 +184,32 @@ class TrainConfig:
     "train" and "val" there is nothing to select on, so every epoch runs and the last is kept.
     """
 
-    cache: Path
-    out: Path
-    model: str = "graph"
+    cache: Path = setting(roles=(RUNTIME, OPTION, PATH, FINAL_RUN))
+    out: Path = setting(roles=(RUNTIME, OPTION, PATH, FINAL_RUN))
+    model: str = setting("graph", roles=(OPTION,))
     obs_frames: int | None = None  # None: the protocol's default (DEFAULT_OBS_FRAMES)
     horizon_frames: int = 30  # K future frames (the benchmark protocol predicts one label: K = 1)
     stride_frames: int = 10  # between window starts
     train_stride_frames: int | None = None  # the training windows' stride alone (None: stride_frames); denser data
-    seed: int = 0
+    seed: int = setting(0, roles=(FINAL_RUN,))
     epochs: int = 15
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-4
     grad_clip: float = 5.0
     patience: int = 5  # early stopping: epochs without a better val score (0: never stop early)
-    lr_schedule: str = "cosine"  # cosine | plateau | none
+    lr_schedule: str = setting("cosine", choices=LR_SCHEDULES)  # cosine | plateau | none
     min_lr: float = 0.0
-    init: Path | None = None  # a trained run directory (or model.pt) to start from: `rundir.initialise_from`
-    architecture: dict[str, Any] = field(default_factory=dict)  # the model's own switches
+    init: Path | None = setting(None, roles=(PATH,))  # a trained run directory (or model.pt) to start from: `rundir.initialise_from`
+    architecture: dict[str, Any] = setting(default_factory=dict, roles=(OPTION,))  # the model's own switches
     train_splits: tuple[str, ...] = ("train",)  # fitted on; ("train", "val"): no val selection
     videos: tuple[str, ...] | None = None  # only these videos of the splits (a cross-validation fold); None: all
-    from_cv: Path | None = None  # a `stipgraph cv` JSON: its temperature calibrates a run trained on train and val
-    resume: bool = False  # continue RUN/last.pt
+    from_cv: Path | None = setting(None, roles=(PATH,))  # a `stipgraph cv` JSON: its temperature calibrates a run trained on train and val
+    resume: bool = setting(False, roles=(RUNTIME, OPTION, FINAL_RUN))  # continue RUN/last.pt
     resident_mb: float = RESIDENT_MB  # hold a split's tracks when they fit, else stream them
-    device: str = "cpu"
-    num_threads: int = 2
-    progress: bool = True
+    device: str = setting("cpu", roles=(RUNTIME,))
+    num_threads: int = setting(2, roles=(RUNTIME,))
+    progress: bool = setting(True, roles=(RUNTIME, OPTION))
 
     @property
     def protocol_name(self) -> str:
@@ -187,7 +237,7 @@ class TrainConfig:
         patience = self.patience
         if isinstance(patience, bool) or not isinstance(patience, int) or patience < 0:
             raise ValueError(f"patience must be a whole number of epochs >= 0 (0: no early stopping), not {patience!r}")
-        check_choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        check_choices(self)
         if not float(self.lr) > 0 or not math.isfinite(float(self.lr)):
             raise ValueError(f"lr must be a positive number, not {self.lr!r}")
         if not 0.0 <= float(self.min_lr) <= float(self.lr):
@@ -218,13 +268,13 @@ class TrainConfig:
 class CrossingTrainConfig(TrainConfig):
     """Training of the crossing task: the shared recipe plus the protocol and the loss weights."""
 
-    protocol: str = "paper"
-    subset: str = "beh"  # benchmark sample set: behaviour tracks, or with bystanders
+    protocol: str = setting("paper", choices=PROTOCOLS)
+    subset: str = setting("beh", choices=SUBSETS)  # benchmark sample set: behaviour tracks, or with bystanders
     aux_weight: float = 0.2  # total weight of the auxiliary behaviour losses
     aux_weights: dict[str, float] | None = None  # relative weight per AUX_NAMES name; see aux_loss_weights
     observed_weight: float = 0.5  # weight of the observed-frame crossing loss
     onset_weight: float = 1.0  # future loss weight of onset windows (not crossing at the last observed frame)
-    switching_loss: str = "mixed"  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
+    switching_loss: str = setting("mixed", choices=SWITCHING_LOSSES)  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
 
     @property
     def protocol_name(self) -> str:
@@ -232,9 +282,7 @@ class CrossingTrainConfig(TrainConfig):
 
     def resolved(self) -> CrossingTrainConfig:
         """Protocol defaults too: the benchmark predicts one label (horizon 1)."""
-        check_choice("protocol", self.protocol, PROTOCOLS)
-        check_choice("subset", self.subset, SUBSETS)
-        check_choice("switching_loss", self.switching_loss, SWITCHING_LOSSES)
+        check_choices(self)
         if not self.onset_weight > 0:
             raise ValueError(f"onset_weight must be positive, not {self.onset_weight}")
         aux_loss_weights(self.aux_weight, self.aux_weights)
@@ -260,18 +308,36 @@ class LocationTrainConfig(TrainConfig):
 
 
 @dataclass
+class CVConfig:
+    """`stipgraph cv`: the training config of every fold, the folds, and where results go."""
+
+    train: TrainConfig  # the model and its settings; its train_splits and videos are the cv's to set
+    json_out: Path
+    out: Path | None = None  # the fold runs; None: beside json_out, `<stem>.folds/`
+    folds: int = 5
+    repeats: int = 1
+    fold_seed: int = 0  # repeat r shuffles with fold_seed + r
+    bootstrap: int = DRAWS
+    progress: bool = True
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.out) if self.out is not None else Path(self.json_out).with_suffix(".folds")
+
+
+@dataclass
 class EvalConfig:
     """`stipgraph eval`: a cache, a run directory, a split; None fields come from the run."""
 
-    cache: Path
-    checkpoint: Path  # the run directory (config.json + model.pt or model.skops), or a file inside it
-    split: str = "val"
+    cache: Path = setting(roles=(PATH,))
+    checkpoint: Path = setting(roles=(PATH,))  # the run directory (config.json + model.pt or model.skops), or a file inside it
+    split: str = setting("val", choices=SPLITS)
     horizon_frames: int | None = None  # None: the model's horizon
-    protocol: str | None = None  # None: the run's (crossing task)
-    subset: str | None = None  # None: the run's (crossing task)
+    protocol: str | None = setting(None, choices=(None, *PROTOCOLS))  # None: the run's (crossing task)
+    subset: str | None = setting(None, choices=(None, *SUBSETS))  # None: the run's (crossing task)
     stride_frames: int | None = None  # None: the run's
-    json_out: Path | None = None
-    reliability_out: Path | None = None  # reliability diagram PNG, before/after calibration
+    json_out: Path | None = setting(None, roles=(PATH,))
+    reliability_out: Path | None = setting(None, roles=(PATH,))  # reliability diagram PNG, before/after calibration
     resident_mb: float = RESIDENT_MB  # see TrainConfig
     bootstrap: int = 1000  # draws of the video-bootstrap 95% intervals (0: none)
     batch_size: int = 256

@@ -7,7 +7,16 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from stipgraph.graphmodel.settings.config import check_choice, check_positive, config_from_dict, config_to_dict
+from stipgraph.graphmodel.settings.config import (
+    DERIVED,
+    SIZE,
+    check_choices,
+    check_positive,
+    config_from_dict,
+    config_to_dict,
+    fields_with,
+    setting,
+)
 from stipgraph.protocols import AUX_NAMES
 
 GRAPH_TYPES = ("star", "fully_connected")
@@ -16,13 +25,11 @@ FEATURE_SETS = ("pedestrian_only", "with_context", "with_object_class")
 TEMPORAL_POOLS = ("mean", "last")
 FUTURE_HEADS = ("gru", "switching")
 ADJACENCY_NORMS = ("none", "row")
-SIZE_FIELDS = ("hidden_size", "edge_dim", "wide_hidden", "cnn_layers", "cnn_kernel", "horizon_frames")
-"""ModelConfig's sizes (units, layers, kernel frames, future steps): each a positive whole number, checked by name."""
 
 
 def settable_fields(config_class: type) -> tuple[str, ...]:
-    """The fields of a model config class a user may set (`--set`, `architecture`): all but its DERIVED."""
-    derived = set(getattr(config_class, "DERIVED", ()))
+    """The fields of a model config class a user may set (`--set`, `architecture`): all but the DERIVED ones."""
+    derived = set(fields_with(config_class, DERIVED))
     return tuple(f.name for f in dataclasses.fields(config_class) if f.name not in derived)
 
 
@@ -71,30 +78,30 @@ class ModelConfig:
     frame, so the MLP learns to recognise crossing from every observed frame, as the observed head does.
     """
 
-    pedestrian_dim: int
-    context_dim: int
-    object_dim: int
-    spatial_dim: int = 8
-    model: str = "graph"
-    hidden_size: int = 64  # node states, embeddings and every GRU
-    edge_dim: int = 32  # the common space of P[v_a, s] and Q v_o
+    pedestrian_dim: int = setting(roles=(DERIVED,))
+    context_dim: int = setting(roles=(DERIVED,))
+    object_dim: int = setting(roles=(DERIVED,))
+    spatial_dim: int = setting(8, roles=(DERIVED,))
+    model: str = setting("graph", roles=(DERIVED,))
+    hidden_size: int = setting(64, roles=(SIZE,))  # node states, embeddings and every GRU
+    edge_dim: int = setting(32, roles=(SIZE,))  # the common space of P[v_a, s] and Q v_o
     graph_layers: int = 2  # paper: 2 (ablation 0..3)
     shared_graph_weights: bool = True  # paper: one W for all layers
-    adjacency_norm: str = "row"  # row: D^-1 A (rows sum to 1); none: the paper's A as written
-    graph_type: str = "star"  # star | fully_connected
-    fully_connected_edges: str = "learned"  # learned | uniform (graph_type fully_connected)
+    adjacency_norm: str = setting("row", choices=ADJACENCY_NORMS)  # row: D^-1 A (rows sum to 1); none: the paper's A as written
+    graph_type: str = setting("star", choices=GRAPH_TYPES)  # star | fully_connected
+    fully_connected_edges: str = setting("learned", choices=FULLY_CONNECTED_EDGES)  # graph_type fully_connected
     temporal: bool = True  # False: no GRU anywhere (paper ablation "no temporal")
-    temporal_pool: str = "last"  # mean | last: how temporal=False pools frames for the future
+    temporal_pool: str = setting("last", choices=TEMPORAL_POOLS)  # mean | last: how temporal=False pools frames for the future
     pedestrian_gru: bool = True  # False: paper ablation "no ped GRU"
     context_gru: bool = False  # True: paper ablation "add ctxt GRU" (over aggregated object nodes)
-    features: str = "with_context"  # pedestrian_only | with_context | with_object_class
-    n_object_classes: int = 0  # class vocabulary of the cache (features with_object_class)
-    horizon_frames: int = 30  # K, future logits per window
-    aux_names: tuple[str, ...] = AUX_NAMES
+    features: str = setting("with_context", choices=FEATURE_SETS)  # pedestrian_only | with_context | with_object_class
+    n_object_classes: int = setting(0, roles=(DERIVED,))  # class vocabulary of the cache (features with_object_class)
+    horizon_frames: int = setting(30, roles=(DERIVED, SIZE))  # K, future logits per window
+    aux_names: tuple[str, ...] = setting(AUX_NAMES, roles=(DERIVED,))
     dropout: float = 0.1
-    cnn_layers: int = 3  # cnn1d: dilated convolutions (dilation 1, 2, 4, ...)
-    cnn_kernel: int = 3  # cnn1d: kernel size in frames
-    future_head: str = "gru"  # gru: one logit per prediction-GRU step; switching: see below
+    cnn_layers: int = setting(3, roles=(SIZE,))  # cnn1d: dilated convolutions (dilation 1, 2, 4, ...)
+    cnn_kernel: int = setting(3, roles=(SIZE,))  # cnn1d: kernel size in frames
+    future_head: str = setting("gru", choices=FUTURE_HEADS)  # gru: one logit per prediction-GRU step; switching: see below
     box_motion: bool = False  # True: derived box motion (model.box_motion) joins the pedestrian input
     ego_motion: bool = False  # True: ego-compensated lateral motion (layers.ego_motion) joins the pedestrian input
     pedestrian_skip: bool = False  # True: the pedestrian's pre-graph state joins the aggregating GRU's input
@@ -102,29 +109,24 @@ class ModelConfig:
     neighbour_dropout: float = 0.0  # training only: a window's context node and objects all dropped, this probability
     input_noise: float = 0.0  # training only: std of Gaussian noise on the standardised inputs
     wide: bool = False  # True: the window's box-motion summary shifts the future head's logits
-    wide_hidden: int = 32  # wide: hidden units of its small MLP
+    wide_hidden: int = setting(32, roles=(SIZE,))  # wide: hidden units of its small MLP
     wide_weight_decay: float = 0.01  # wide: the Adam weight decay of its parameters (the rest: weight_decay)
     wide_lr_scale: float = 10.0  # wide: its learning rate, a multiple of the rest's
     wide_start: bool = False  # wide: a second MLP, of the summary and the last frame's scene context, shifts the start logit
     wide_observed: bool = False  # wide: its now shift also on every observed frame's logit (that frame's window)
 
     def __post_init__(self) -> None:
-        for name in SIZE_FIELDS:
+        for name in fields_with(type(self), SIZE):
             check_positive(name, getattr(self, name))
         if not 0 <= self.graph_layers <= 8:
             raise ValueError(f"graph_layers must be in 0..8, not {self.graph_layers}")
-        check_choice("graph_type", self.graph_type, GRAPH_TYPES)
-        check_choice("fully_connected_edges", self.fully_connected_edges, FULLY_CONNECTED_EDGES)
-        check_choice("features", self.features, FEATURE_SETS)
-        check_choice("temporal_pool", self.temporal_pool, TEMPORAL_POOLS)
-        check_choice("adjacency_norm", self.adjacency_norm, ADJACENCY_NORMS)
+        check_choices(self)
         if self.features == "with_object_class" and self.n_object_classes < 1:
             raise ValueError("features with_object_class needs n_object_classes >= 1 (the cache's class list)")
         if self.model == "concat" and self.features == "pedestrian_only":
             raise ValueError("model concat concatenates context and objects; features pedestrian_only leaves none")
         if self.context_gru and (self.model != "graph" or not self.temporal or self.features == "pedestrian_only"):
             raise ValueError("context_gru needs model graph, temporal and object nodes (features not pedestrian_only)")
-        check_choice("future_head", self.future_head, FUTURE_HEADS)
         if self.future_head == "switching" and (self.model not in ("graph", "concat") or not self.temporal):
             raise ValueError("future_head switching needs model graph or concat with temporal on")
         if (not 0.0 <= self.node_dropout < 1.0 or self.input_noise < 0 or not 0.0 <= self.dropout < 1.0
@@ -140,10 +142,6 @@ class ModelConfig:
                            ("wide_observed", "adds the wide path's now shift to the observed frames' logits")):
             if getattr(self, part) and not (self.wide and self.future_head == "switching"):
                 raise ValueError(f"{part} {what}: it needs wide and future_head switching")
-
-    DERIVED = ("pedestrian_dim", "context_dim", "object_dim", "spatial_dim", "model", "n_object_classes",
-               "horizon_frames", "aux_names")
-    """Fields the run fills in (the cache's dims, the registry name, the horizon); the rest are settable."""
 
     @classmethod
     def for_run(cls, name: str, architecture: dict[str, Any], facts: dict[str, Any], horizon_frames: int) -> ModelConfig:

@@ -11,14 +11,10 @@ from typing import Any, Sequence
 
 from stipgraph.errors import InputError
 from stipgraph.graphmodel.settings import registry
-from stipgraph.graphmodel.settings.config import TrainConfig
+from stipgraph.graphmodel.settings.config import OPTION, TrainConfig, fields_with
 from stipgraph.graphmodel.settings.model import settable_fields
 from stipgraph.graphmodel.settings.recipes import applicable, recipe_settings
 from stipgraph.location_protocol import parse_trapezoid
-
-NOT_SETTABLE = frozenset({"cache", "out", "resume", "progress", "model", "architecture"})
-"""Training fields `--set` may not change (they have options of their own or are not settings)."""
-
 
 def _fields(spec: registry.ModelSpec) -> tuple[dict[str, dataclasses.Field], dict[str, dataclasses.Field]]:
     """(training fields of the model's task config, the model's settable architecture fields), by name."""
@@ -89,7 +85,8 @@ def parse_overrides(items: Sequence[str], model: str, given: set[str],
     """`--set NAME=VALUE` items -> option values, NAME a training setting or a setting of `model`; a NAME
     also in `given` (an option's value; `flags` names its flag) or in two items is refused."""
     training, architecture = _fields(registry.get(model))
-    fields = {**{n: f for n, f in training.items() if n not in NOT_SETTABLE}, **architecture}
+    not_settable = set(fields_with(registry.get(model).task.config_class, OPTION))
+    fields = {**{n: f for n, f in training.items() if n not in not_settable}, **architecture}
     parsed: dict[str, Any] = {}
     for item in items:
         name, sep, text = item.partition("=")

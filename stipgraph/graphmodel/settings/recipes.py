@@ -29,19 +29,23 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
 }
 """recipe -> model -> protocol -> settings (training fields and model switches alike)."""
 DEFAULT_RECIPE = "cv"
-REQUIRES: dict[str, dict[str, Any]] = {"wide": {"future_head": "switching"},
-                                        "wide_start": {"future_head": "switching", "wide": True},
+REQUIRES: dict[str, dict[str, Any]] = {"wide_start": {"future_head": "switching", "wide": True},
                                         "wide_observed": {"future_head": "switching", "wide": True}}
 """A recipe setting that holds only beside these values: where the user changes one (`--set
-future_head=gru`), the recipe does not give it either."""
+future_head=gru`), the recipe does not give it either. Each rule is what `ModelConfig` itself refuses
+(tests/test_graphmodel_recipes.py)."""
+CHOSEN_BESIDE: dict[str, dict[str, Any]] = {"wide": {"future_head": "switching"}}
+"""A recipe setting cross-validation chose only beside these values, though the model takes it without them
+(the wide path shifts the paper's head too): where the user changes one, the recipe does not give it either."""
 
 
 def applicable(chosen: dict[str, Any], given: dict[str, Any]) -> dict[str, Any]:
     """The recipe settings `chosen` that fill what the user did not give (`given`: name -> value), less those
-    whose REQUIRES the user's values break."""
+    whose REQUIRES or CHOSEN_BESIDE the user's values break."""
     merged = {**chosen, **given}
     return {name: value for name, value in chosen.items() if name not in given
-            and all(merged.get(key) == wanted for key, wanted in REQUIRES.get(name, {}).items())}
+            and all(merged.get(key) == wanted
+                    for key, wanted in {**REQUIRES.get(name, {}), **CHOSEN_BESIDE.get(name, {})}.items())}
 
 
 def recipe_settings(recipe: str, model: str, protocol: str) -> dict[str, Any]:

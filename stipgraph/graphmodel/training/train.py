@@ -47,6 +47,7 @@ from stipgraph.graphmodel.models import classical
 from stipgraph.graphmodel.settings.model import architecture_config
 from stipgraph.graphmodel.models.summary import SUMMARY_DIM, window_summary
 from stipgraph.graphmodel.settings.options import read_cv
+from stipgraph.graphmodel.training.resume import ResumeState, restore_rng, rng_state
 from stipgraph.graphmodel.training.run_replace import replacing, waiting
 from stipgraph.graphmodel.training.rundir import CHECKPOINT_FILE, CONFIG_FILE, ESTIMATOR_FILE, LAST_FILE, RUN_FILES
 from stipgraph.graphmodel.training.runlog import (
@@ -64,9 +65,6 @@ from stipgraph.io import sha256_file, write_json_atomic
 
 PLATEAU_FACTOR = 0.5
 PLATEAU_PATIENCE = 2
-RUNTIME_FIELDS = frozenset({"resume", "progress", "num_threads", "device", "cache", "out"})
-"""TrainConfig fields a resumed run may change; every other one must match the interrupted run."""
-LAST_FORMAT = 1
 SLOW_EPOCH_ENV = "STIPGRAPH_TEST_SLOW_EPOCH_SECONDS"
 """Test hook: seconds to sleep after each finished epoch (its files written), so a test can kill
 training between two epochs."""
@@ -133,10 +131,10 @@ def run_config_of(cfg: TrainConfig, model_cfg: Any, data: Data) -> dict[str, Any
     }
 
 
-def run(cfg: TrainConfig) -> dict[str, Any]:
+def run(cfg: TrainConfig, pauses: Pauses | None = None) -> dict[str, Any]:
     """Train (or fit) the model of `cfg`; returns the run summary. `cfg.resume` continues from
     RUN/last.pt (without a last.pt it starts afresh); a fresh start replaces the previous run's files
-    once it finishes, and puts them back if it fails."""
+    once it finishes, and puts them back if it fails. `pauses`: test hooks (None: from the environment)."""
     spec, cfg = resolve(cfg)
     out = Path(cfg.out)
     if not spec.neural:
@@ -147,7 +145,7 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
             return _fit_classical(spec, cfg)
     fresh = not (cfg.resume and (out / LAST_FILE).is_file())
     with distributed.session(cfg.device) as context, replacing(out, RUN_FILES, fresh, active=context.is_main):
-        return _train_network(spec, cfg, context)
+        return _train_network(spec, cfg, context, pauses)
 
 
 def model_config(spec: registry.ModelSpec, cfg: TrainConfig, facts: dict[str, Any]) -> Any:
@@ -234,43 +232,6 @@ def _make_scheduler(optimiser, cfg: TrainConfig):
     return None
 
 
-def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
-    state = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _restore_rng(state: dict[str, Any]) -> np.random.Generator:
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    rng = np.random.default_rng()
-    rng.bit_generator.state = state["numpy"]
-    return rng
-
-
-def _load_last(path: Path) -> dict[str, Any]:
-    last = rundir.load_weights(path)
-    needed = {"format", "epoch", "config", "model", "optimiser", "scheduler", "rng", "history", "best",
-              "epochs_since_best", "finished", "stopped_early"}
-    if not isinstance(last, dict) or not needed <= set(last) or last["format"] != LAST_FORMAT:
-        raise InputError(f"not a resume state of this version (format {LAST_FORMAT})", path=path)
-    return last
-
-
-def _check_resumable(last: dict[str, Any], train_dict: dict[str, Any], identity: dict[str, Any], path: Path) -> None:
-    stored = last["config"]["train"]
-    changed = sorted(key for key in set(stored) | set(train_dict)
-                     if key not in RUNTIME_FIELDS and stored.get(key) != train_dict.get(key))
-    if changed:
-        details = ", ".join(f"{key} {stored.get(key)!r} -> {train_dict.get(key)!r}" for key in changed)
-        raise InputError(f"cannot resume with other settings ({details}); use the same options or a new --out",
-                         path=path)
-    if last["config"]["cache"] != identity:
-        raise InputError("cannot resume on another cache (dataset, mode, encoder or config hash differ)", path=path)
-
-
 def _initialise(model: torch.nn.Module, source: Path, log: RunLog) -> None:
     try:
         names = rundir.initialise_from(model, Path(source))
@@ -324,155 +285,233 @@ def _quiet(message: str) -> None:
     """The log of a rank other than 0, which writes nothing."""
 
 
-def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
-                   context: distributed.Context = distributed.SINGLE) -> dict[str, Any]:
-    task = spec.task
-    out = Path(cfg.out)
-    last_path = out / LAST_FILE
-    train_dict = cfg.to_dict()
-    last = context.from_main(lambda: _load_last(last_path) if cfg.resume and last_path.is_file() else None)
-    asked = cfg
-    if context.active:
-        cfg = dataclasses.replace(cfg, device=context.device(cfg.device), progress=cfg.progress and context.is_main)
+@dataclasses.dataclass(frozen=True)
+class Pauses:
+    """Test hooks: seconds to sleep after each finished epoch (its files written) and after each optimiser step,
+    so a test can kill training between two epochs or inside one. Read once, where a run starts."""
+
+    epoch: float = 0.0
+    batch: float = 0.0
+
+    @classmethod
+    def from_environment(cls) -> Pauses:
+        """`SLOW_EPOCH_ENV` and `SLOW_BATCH_ENV` (unset: no pause), which a test sets for a training subprocess."""
+        return cls(*(float(os.environ.get(name) or 0) for name in (SLOW_EPOCH_ENV, SLOW_BATCH_ENV)))
+
+
+@dataclasses.dataclass
+class _Trainer:
+    """What one network run trains with: the settings, the data, the network and its optimiser, the run's files."""
+
+    spec: registry.ModelSpec
+    cfg: TrainConfig
+    context: distributed.Context
+    data: Data
+    model_cfg: Any
+    model: torch.nn.Module
+    loss_fn: Any
+    optimiser: torch.optim.Optimizer
+    scheduler: Any
+    rng: np.random.Generator
+    started: float
+    load_seconds: float
+
+    @property
+    def out(self) -> Path:
+        return Path(self.cfg.out)
+
+    @property
+    def main(self) -> bool:
+        return self.context.is_main
+
+
+@dataclasses.dataclass
+class _Progress:
+    """Where a run stands between epochs: the bookkeeping last.pt carries beside the weights."""
+
+    run_config: dict[str, Any]
+    history: list[dict[str, Any]]
+    best: dict[str, Any] | None
+    epochs_since_best: int
+    finished: bool
+    stopped_early: bool
+    first_epoch: int
+    resumed_from: int | None
+
+
+def _set_up(spec: registry.ModelSpec, cfg: TrainConfig, context: distributed.Context, last: ResumeState | None,
+            asked: TrainConfig) -> _Trainer:
+    """Seed, read the data, refuse a resume of other settings (or a `--from-cv` of another cache), build the
+    network with the train split's statistics, its loss and optimiser."""
     torch.set_num_threads(max(1, cfg.num_threads))
     seed_everything(cfg.seed)
     started = time.perf_counter()
     data = load_data(spec, cfg)
-    train_set, val_set = data.train, data.val
     load_seconds = time.perf_counter() - started
     if last is not None:
-        _check_resumable(last, train_dict, data.identity, last_path)
-    if cfg.from_cv is not None and val_set is None:
+        last.check_resumable(asked.to_dict(), data.identity, Path(cfg.out) / LAST_FILE)
+    if cfg.from_cv is not None and data.val is None:
         context.from_main(lambda: _check_cv_cache(cfg, data))
-
     model_cfg = model_config(spec, cfg, data.facts)
     model = rundir.build_network(spec, model_cfg).to(cfg.device)
-    model.set_feature_stats(train_set.feature_stats())
+    model.set_feature_stats(data.train.feature_stats())
     if getattr(model, "wide", None) is not None:
-        model.set_summary_stats(*_summary_stats(train_set, cfg.batch_size))
-    loss_fn = task.loss(cfg, train_set)
+        model.set_summary_stats(*_summary_stats(data.train, cfg.batch_size))
+    loss_fn = spec.task.loss(cfg, data.train)
     optimiser = torch.optim.Adam(_parameter_groups(model, cfg.lr), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = _make_scheduler(optimiser, cfg)
-    rng = np.random.default_rng(cfg.seed)
-    columns = metric_columns(task.val_columns)
-    patience = cfg.patience if cfg.selects_on_val else 0
+    return _Trainer(spec, cfg, context, data, model_cfg, model, loss_fn, optimiser, scheduler,
+                    np.random.default_rng(cfg.seed), started, load_seconds)
 
-    main = context.is_main
-    if main:
-        out.mkdir(parents=True, exist_ok=True)
-    log = RunLog(out / LOG_FILE, fresh=last is None) if main else _quiet
-    if last is None:
-        run_config = run_config_of(asked, model_cfg, data)
-        if main:
-            for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE, ESTIMATOR_FILE):
-                (out / stale).unlink(missing_ok=True)
-            write_json_atomic(out / CONFIG_FILE, run_config)
-        history, best, epochs_since_best, finished, stopped_early, first_epoch = [], None, 0, False, False, 1
-        held_out = f"{len(val_set)} val" if val_set is not None else "no val (fitted on train and val)"
-        log(f"start: seed {cfg.seed}, {len(train_set)} train / {held_out} windows, {cfg.epochs} epochs, "
-            f"lr {cfg.lr} ({cfg.lr_schedule}), patience {patience or 'off'}{context.describe()}"
-            + (" (resume asked, but no last.pt: started afresh)" if cfg.resume else ""))
-        if cfg.init is not None:
-            _initialise(model, cfg.init, log)
+
+def _start_fresh(run: _Trainer, asked: TrainConfig, log: Any) -> _Progress:
+    """A new run: config.json written, the files of an earlier run in the folder cleared, `--init` applied."""
+    cfg, out, train_set, val_set = run.cfg, run.out, run.data.train, run.data.val
+    run_config = run_config_of(asked, run.model_cfg, run.data)
+    if run.main:
+        for stale in (LAST_FILE, CHECKPOINT_FILE, CALIBRATION_FILE, ESTIMATOR_FILE):
+            (out / stale).unlink(missing_ok=True)
+        write_json_atomic(out / CONFIG_FILE, run_config)
+    held_out = f"{len(val_set)} val" if val_set is not None else "no val (fitted on train and val)"
+    patience = cfg.patience if cfg.selects_on_val else 0
+    log(f"start: seed {cfg.seed}, {len(train_set)} train / {held_out} windows, {cfg.epochs} epochs, "
+        f"lr {cfg.lr} ({cfg.lr_schedule}), patience {patience or 'off'}{run.context.describe()}"
+        + (" (resume asked, but no last.pt: started afresh)" if cfg.resume else ""))
+    if cfg.init is not None:
+        _initialise(run.model, cfg.init, log)
+    return _Progress(run_config, [], None, 0, False, False, 1, None)
+
+
+def _resume(run: _Trainer, last: ResumeState, columns: list[str], log: Any) -> _Progress:
+    """An interrupted run: weights, optimiser, scheduler and random states as last.pt left them."""
+    out = run.out
+    if run.main and (not (out / CONFIG_FILE).is_file() or json.loads((out / CONFIG_FILE).read_text()) != last.config):
+        write_json_atomic(out / CONFIG_FILE, last.config)
+    run.model.load_state_dict(last.model)
+    run.optimiser.load_state_dict(last.optimiser)
+    if run.scheduler is not None:
+        run.scheduler.load_state_dict(last.scheduler)
+    run.rng = restore_rng(last.rng)
+    if run.main:
+        write_metrics(out / METRICS_FILE, last.history, columns)
+    log(f"resume after epoch {last.epoch}{run.context.describe()}" + (" (already finished)" if last.finished else ""))
+    return _Progress(last.config, list(last.history), last.best, last.epochs_since_best, last.finished,
+                     last.stopped_early, int(last.epoch) + 1, int(last.epoch))
+
+
+def _run_epoch(run: _Trainer, progress: _Progress, epoch: int, network: torch.nn.Module, shard: Any,
+               pauses: Pauses) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Train one epoch, validate, keep the model if it is the best so far, step the schedule; the metrics row
+    and the val metrics."""
+    cfg, task, val_set = run.cfg, run.spec.task, run.data.val
+    epoch_start = time.perf_counter()
+    lr = float(run.optimiser.param_groups[0]["lr"])
+    run.context.seed_epoch(cfg.seed, epoch)
+    train_loss = engine.train_one_epoch(network, run.data.train, run.loss_fn, run.optimiser, task.inputs,
+                                        cfg.batch_size, cfg.device, cfg.grad_clip, run.rng, pauses.batch, shard)
+    if val_set is not None:
+        val_loss, val = run.context.from_main(lambda: _validate(task, run.model, val_set, run.loss_fn, cfg))
+        score = task.score(val)
+        improved = progress.best is None or score > tuple(progress.best["score"])
+    else:  # fitted on val too: nothing to select on, the last epoch is kept
+        val_loss, val, score, improved = None, {}, (float(epoch), 0.0), True
+    if improved:
+        progress.best, progress.epochs_since_best = {"epoch": epoch, "score": list(score), "val": val}, 0
+        if run.main:
+            rundir.save_torch({"state_dict": run.model.state_dict(), "config": progress.run_config, "epoch": epoch},
+                              run.out / CHECKPOINT_FILE)
     else:
-        run_config = last["config"]
-        if main and (not (out / CONFIG_FILE).is_file() or json.loads((out / CONFIG_FILE).read_text()) != run_config):
-            write_json_atomic(out / CONFIG_FILE, run_config)
-        model.load_state_dict(last["model"])
-        optimiser.load_state_dict(last["optimiser"])
-        if scheduler is not None:
-            scheduler.load_state_dict(last["scheduler"])
-        rng = _restore_rng(last["rng"])
-        history, best = list(last["history"]), last["best"]
-        epochs_since_best, finished, stopped_early = last["epochs_since_best"], last["finished"], last["stopped_early"]
-        first_epoch = int(last["epoch"]) + 1
-        if main:
-            write_metrics(out / METRICS_FILE, history, columns)
-        log(f"resume after epoch {last['epoch']}{context.describe()}" + (" (already finished)" if finished else ""))
+        progress.epochs_since_best += 1
+    if isinstance(run.scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
+        run.scheduler.step(val_loss if val_loss is not None else train_loss)
+    elif run.scheduler is not None:
+        run.scheduler.step()
+    patience = cfg.patience if cfg.selects_on_val else 0
+    progress.stopped_early = bool(patience) and progress.epochs_since_best >= patience
+    progress.finished = progress.stopped_early or epoch == cfg.epochs
+    row = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+           **{f"val_{name}": val.get(name) for name in task.val_columns}, "lr": lr,
+           "seconds": time.perf_counter() - epoch_start, "best": int(improved)}
+    return row, val
+
+
+def _save_epoch(run: _Trainer, progress: _Progress, row: dict[str, Any], columns: list[str],
+                tensorboard: TensorBoard | None) -> None:
+    """After an epoch, rank 0 writes last.pt (what the next epoch depends on), metrics.csv and TensorBoard."""
+    progress.history.append(row)
+    if not run.main:
+        return
+    ResumeState(epoch=row["epoch"], config=progress.run_config, model=run.model.state_dict(),
+                optimiser=run.optimiser.state_dict(),
+                scheduler=None if run.scheduler is None else run.scheduler.state_dict(), rng=rng_state(run.rng),
+                history=progress.history, best=progress.best, epochs_since_best=progress.epochs_since_best,
+                finished=progress.finished, stopped_early=progress.stopped_early).save(run.out / LAST_FILE)
+    write_metrics(run.out / METRICS_FILE, progress.history, columns)
+    tensorboard.epoch(row)
+
+
+def _epochs(run: _Trainer, progress: _Progress, columns: list[str], log: Any, pauses: Pauses) -> None:
+    """The epoch loop from where `progress` stands to the last epoch or an early stop, with its progress bar."""
+    cfg, model, train_set, loss_fn, task = run.cfg, run.model, run.data.train, run.loss_fn, run.spec.task
 
     def probe() -> torch.Tensor:  # the loss of the first batch (DDP: which parameters the loss leaves unused)
         batch = train_set.batch(range(min(cfg.batch_size, len(train_set))))
         return loss_fn(model(**task.inputs(batch, cfg.device)), batch)
 
-    network = context.wrap(model, probe)  # what trains; `model` (the same parameters) validates and is saved
-    shard = context.shard()
-    tensorboard = TensorBoard(out / TENSORBOARD_DIR, log, columns) if main and not finished else None
-    slow, pause = (float(os.environ.get(name) or 0) for name in (SLOW_EPOCH_ENV, SLOW_BATCH_ENV))
-    epoch = first_epoch - 1
+    network = run.context.wrap(model, probe)  # what trains; `model` (the same parameters) validates and is saved
+    shard = run.context.shard()
+    first = progress.first_epoch
+    tensorboard = TensorBoard(run.out / TENSORBOARD_DIR, log, columns) if run.main and not progress.finished else None
+    epoch = first - 1
     try:
-        final_epoch = first_epoch - 1 if finished else cfg.epochs
-        bar = tqdm(range(first_epoch, final_epoch + 1), desc="train", unit="epoch", file=sys.stderr,
-                   initial=first_epoch - 1, total=cfg.epochs, disable=not cfg.progress or finished)
+        bar = tqdm(range(first, (first - 1 if progress.finished else cfg.epochs) + 1), desc="train", unit="epoch",
+                   file=sys.stderr, initial=first - 1, total=cfg.epochs, disable=not cfg.progress or progress.finished)
         for epoch in bar:
-            epoch_start = time.perf_counter()
-            lr = float(optimiser.param_groups[0]["lr"])
-            context.seed_epoch(cfg.seed, epoch)
-            train_loss = engine.train_one_epoch(network, train_set, loss_fn, optimiser, task.inputs, cfg.batch_size,
-                                                cfg.device, cfg.grad_clip, rng, pause, shard)
-            if val_set is not None:
-                val_loss, val = context.from_main(lambda: _validate(task, model, val_set, loss_fn, cfg))
-                score = task.score(val)
-                improved = best is None or score > tuple(best["score"])
-            else:  # fitted on val too: nothing to select on, the last epoch is kept
-                val_loss, val, score, improved = None, {}, (float(epoch), 0.0), True
-            if improved:
-                best, epochs_since_best = {"epoch": epoch, "score": list(score), "val": val}, 0
-                if main:
-                    rundir.save_torch({"state_dict": model.state_dict(), "config": run_config, "epoch": epoch},
-                                      out / CHECKPOINT_FILE)
-            else:
-                epochs_since_best += 1
-            if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
-                scheduler.step(val_loss if val_loss is not None else train_loss)
-            elif scheduler is not None:
-                scheduler.step()
-            stopped_early = bool(patience) and epochs_since_best >= patience
-            finished = stopped_early or epoch == cfg.epochs
-            row = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                   **{f"val_{name}": val.get(name) for name in task.val_columns}, "lr": lr,
-                   "seconds": time.perf_counter() - epoch_start, "best": int(improved)}
-            history.append(row)
-            if main:
-                rundir.save_torch({
-                    "format": LAST_FORMAT, "epoch": epoch, "config": run_config, "model": model.state_dict(),
-                    "optimiser": optimiser.state_dict(),
-                    "scheduler": None if scheduler is None else scheduler.state_dict(),
-                    "rng": _rng_state(rng), "history": history, "best": best, "epochs_since_best": epochs_since_best,
-                    "finished": finished, "stopped_early": stopped_early,
-                }, last_path)
-                write_metrics(out / METRICS_FILE, history, columns)
-                tensorboard.epoch(row)
-            val_text = "-" if val_loss is None else f"{val_loss:.4f}"
-            log(f"epoch {epoch}: train loss {train_loss:.4f}, val loss {val_text}, val auc {_fmt(val.get('auc'))}"
-                + (" (kept)" if improved else ""))
-            bar.set_postfix(loss=f"{train_loss:.3f}", val_auc="-" if val.get("auc") is None else f"{val['auc']:.3f}")
-            if slow:
-                time.sleep(slow)
-            if stopped_early:
-                log(f"early stop: no better val score for {epochs_since_best} epochs")
+            row, val = _run_epoch(run, progress, epoch, network, shard, pauses)
+            _save_epoch(run, progress, row, columns, tensorboard)
+            val_text = "-" if row["val_loss"] is None else f"{row['val_loss']:.4f}"
+            val_auc = val.get("auc")
+            log(f"epoch {epoch}: train loss {row['train_loss']:.4f}, val loss {val_text}, val auc {_fmt(val_auc)}"
+                + (" (kept)" if row["best"] else ""))
+            bar.set_postfix(loss=f"{row['train_loss']:.3f}", val_auc="-" if val_auc is None else f"{val_auc:.3f}")
+            if pauses.epoch:
+                time.sleep(pauses.epoch)
+            if progress.stopped_early:
+                log(f"early stop: no better val score for {progress.epochs_since_best} epochs")
                 break
     except engine.NonFinite as problem:
-        where = f"epoch {epoch}, batch {problem.batch}" if problem.batch is not None else f"epoch {epoch}"
-        kept = (f"kept {LAST_FILE} of epoch {epoch - 1} and {CHECKPOINT_FILE} of epoch {best['epoch']}"
-                if best is not None else "no epoch finished, nothing kept")
-        if last is None and main and waiting(out):
-            kept = "the run the folder held before is put back"
-        message = (f"{problem.what} is {problem.value} at {where} (lr {cfg.lr}); training stopped, {kept}; "
-                   "train again with a lower --lr")
+        message = _diverged(run, progress, problem, epoch)
         log(f"stopped: {message}")
-        raise TrainingDiverged(message, path=out) from None
+        raise TrainingDiverged(message, path=run.out) from None
     finally:
         if tensorboard is not None:
             tensorboard.close()
 
+
+def _diverged(run: _Trainer, progress: _Progress, problem: engine.NonFinite, epoch: int) -> str:
+    """The one line of a non-finite loss or gradient: where, what is kept (or put back), what to do."""
+    where = f"epoch {epoch}, batch {problem.batch}" if problem.batch is not None else f"epoch {epoch}"
+    best = progress.best
+    kept = (f"kept {LAST_FILE} of epoch {epoch - 1} and {CHECKPOINT_FILE} of epoch {best['epoch']}"
+            if best is not None else "no epoch finished, nothing kept")
+    if progress.resumed_from is None and run.main and waiting(run.out):
+        kept = "the run the folder held before is put back"
+    return (f"{problem.what} is {problem.value} at {where} (lr {run.cfg.lr}); training stopped, {kept}; "
+            "train again with a lower --lr")
+
+
+def _finish(run: _Trainer, progress: _Progress, log: Any) -> dict[str, Any]:
+    """Calibrate the kept model (on val, or by the cross-validation's temperature) and summarise the run."""
+    cfg, out, val_set, best = run.cfg, run.out, run.data.val, progress.best
     temperature = None
     if val_set is not None:
-        calibration = context.from_main(lambda: _calibrate(spec, model, cfg, val_set, out))
+        calibration = run.context.from_main(lambda: _calibrate(run.spec, run.model, cfg, val_set, out))
         temperature = calibration["temperature"]
         log(f"done: kept epoch {best['epoch']}; temperature {calibration['temperature']:.4f} fitted on val "
             f"(ECE {_fmt(calibration['ece_before'])} -> {_fmt(calibration['ece_after'])})")
     elif cfg.from_cv is not None:
-        calibration = context.from_main(lambda: _calibration_from_cv(cfg, data, out / CHECKPOINT_FILE, best["epoch"]))
+        calibration = run.context.from_main(
+            lambda: _calibration_from_cv(cfg, run.data, out / CHECKPOINT_FILE, best["epoch"]))
         temperature = calibration["temperature"]
         log(f"done: kept the last epoch, {best['epoch']}; temperature {temperature:.4f} from the cross-validation "
             f"{cfg.from_cv}")
@@ -482,13 +521,32 @@ def _train_network(spec: registry.ModelSpec, cfg: TrainConfig,
         "run_dir": str(out),
         "best_epoch": best["epoch"],
         "val": best["val"],
-        "history": history,
-        "epochs_run": len(history),
-        "stopped_early": stopped_early,
+        "history": progress.history,
+        "epochs_run": len(progress.history),
+        "stopped_early": progress.stopped_early,
         "temperature": temperature,
-        "resumed_from": None if last is None else int(last["epoch"]),
-        "train_windows": len(train_set),
+        "resumed_from": progress.resumed_from,
+        "train_windows": len(run.data.train),
         "val_windows": 0 if val_set is None else len(val_set),
-        "load_seconds": load_seconds,
-        "seconds": time.perf_counter() - started,
+        "load_seconds": run.load_seconds,
+        "seconds": time.perf_counter() - run.started,
     }
+
+
+def _train_network(spec: registry.ModelSpec, cfg: TrainConfig, context: distributed.Context = distributed.SINGLE,
+                   pauses: Pauses | None = None) -> dict[str, Any]:
+    """Train a network: set up, start afresh or resume from last.pt, run the epochs, calibrate, summarise."""
+    pauses = Pauses.from_environment() if pauses is None else pauses
+    last_path = Path(cfg.out) / LAST_FILE
+    last = context.from_main(lambda: ResumeState.load(last_path) if cfg.resume and last_path.is_file() else None)
+    asked = cfg
+    if context.active:
+        cfg = dataclasses.replace(cfg, device=context.device(cfg.device), progress=cfg.progress and context.is_main)
+    run = _set_up(spec, cfg, context, last, asked)
+    columns = metric_columns(spec.task.val_columns)
+    if run.main:
+        run.out.mkdir(parents=True, exist_ok=True)
+    log = RunLog(run.out / LOG_FILE, fresh=last is None) if run.main else _quiet
+    progress = _start_fresh(run, asked, log) if last is None else _resume(run, last, columns, log)
+    _epochs(run, progress, columns, log, pauses)
+    return _finish(run, progress, log)
