@@ -12,6 +12,8 @@ contract: the INPUT_KEYS tensors of a batch in, a dict with `future_logits` (B, 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -39,6 +41,16 @@ CONTRACT_KEYS = ("future_logits", "observed_logits", "aux_logits")
 UNION_EXTRA = 17
 """Concat's union node beyond the 2H pooled object states: masked mean and max of the 8-d
 spatial vectors, and the fraction of object slots filled."""
+
+
+class ObjectNodes(NamedTuple):
+    """A window's object nodes: states (B, T, N, H), zero where padded or dropped; which are real, (B, T, N)
+    bool and (B, T, N, 1) float; standardised spatial vectors (B, T, N, 8), zero where not real."""
+
+    state: torch.Tensor
+    mask: torch.Tensor
+    mask_f: torch.Tensor
+    std_spatial: torch.Tensor
 
 
 def _shift_mlp(inputs: int, hidden: int, shifts: int) -> nn.Sequential:
@@ -197,68 +209,94 @@ class GraphIntentModel(StandardisedModel):
         pedestrian (B, T, Dp), context (B, T, Dc), objects (B, T, N, Do), spatial (B, T, N, 8),
         object_mask (B, T, N) bool, context_spatial (B, T, 8), object_class (B, T, N) int
         (needed by features with_object_class only). `horizon_frames` (<= the configured K)
-        produces fewer future steps (a prefix).
+        produces fewer future steps (a prefix). The parts are those of `OnlineGraphStep`: the
+        pedestrian's state, the object and context nodes, the graph, the aggregating GRU and the heads.
         """
-        config = self.config
-        horizon = check_horizon(config, horizon_frames)
-        pedestrian = self._noisy(self._standardise("pedestrian", pedestrian))  # (B, T, Dp)
-        if config.box_motion:
-            pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
-        if config.ego_motion:
-            pedestrian = torch.cat([pedestrian, ego_motion(context_spatial)], dim=-1)
-        pedestrian_state = self._temporal("pedestrian_gru", self.embed_pedestrian(pedestrian))  # (B, T, H)
-        out: dict[str, torch.Tensor] = {}
-        nodes = [pedestrian_state.unsqueeze(2)]  # node rows of X: (B, T, 1, H) each, objects (B, T, N, H)
-        adjacency = None
+        horizon = check_horizon(self.config, horizon_frames)
+        pedestrian_state = self._pedestrian_state(pedestrian, context_spatial)  # (B, T, H)
+        context_input = None
         if self.uses_context:
             context_input = self.embed_context(self._noisy(self._standardise("context", context)))  # (B, T, H)
-        alone = None  # training only: windows whose whole neighbourhood (context node and objects) is dropped
-        if self.training and config.neighbour_dropout > 0 and self.uses_context:
-            alone = torch.rand(pedestrian.shape[0], device=pedestrian.device) < config.neighbour_dropout  # (B,)
+        alone = self._alone(pedestrian.shape[0], pedestrian.device)
+        found = None
         if self.uses_objects:
-            mask = object_mask.bool()
-            if alone is not None:
-                mask = mask & ~alone[:, None, None]
-            if self.training and config.node_dropout > 0:  # drop whole object nodes of whole windows
-                keep = torch.rand(mask.shape[0], 1, mask.shape[2], device=mask.device) >= config.node_dropout
-                mask = mask & keep  # (B, T, N)
-            mask_f = mask.unsqueeze(-1).to(objects.dtype)  # (B, T, N, 1)
-            std_spatial = self._standardise("spatial", spatial) * mask_f  # (B, T, N, 8)
-            object_state = self.embed_object(self._noisy(self._standardise("objects", objects)))  # (B, T, N, H)
-            if config.features == "with_object_class":
-                if object_class is None:
-                    raise ValueError("features with_object_class needs the object_class input")
-                object_state = object_state + self.embed_class(object_class.long().clamp(0, config.n_object_classes - 1))
-            object_state = object_state * mask_f
-            if config.model == "concat":
-                mean_state, max_state = masked_pool(object_state, mask_f)  # (B, T, H) each
-                mean_spatial, max_spatial = masked_pool(std_spatial, mask_f)  # (B, T, 8) each
-                union = torch.cat([mean_state, max_state, mean_spatial, max_spatial, mask_f.mean(2)], dim=-1)
-                context_input = context_input + self.embed_union(union)  # (B, T, H)
-        if self.uses_context:
-            context_state = self._temporal("context_gru", context_input)  # (B, T, H)
-            if alone is not None:
-                context_state = context_state * (~alone).to(context_state.dtype)[:, None, None]
+            found = self._object_nodes(objects, spatial, object_mask, object_class, alone)
+            if self.config.model == "concat":
+                context_input = context_input + self._union(found)  # (B, T, H)
+        context_state = self._context_state(context_input, alone) if self.uses_context else None
+        parts, out = self._graph(pedestrian_state, context_state, found, spatial, context_spatial, alone)
+        refined = self.dropout(torch.cat(parts, dim=-1))  # (B, T, width)
+        heads = self._heads(refined, context, context_spatial, horizon)
+        return {**{key: heads.pop(key) for key in CONTRACT_KEYS}, **out, **heads}
+
+    def _pedestrian_state(self, pedestrian: torch.Tensor, context_spatial: torch.Tensor) -> torch.Tensor:
+        """The pedestrian node's state (B, T, H): standardised features (noisy while training), box and ego
+        motion beside them where switched on, embedded, through the pedestrian GRU."""
+        pedestrian = self._noisy(self._standardise("pedestrian", pedestrian))  # (B, T, Dp)
+        if self.config.box_motion:
+            pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
+        if self.config.ego_motion:
+            pedestrian = torch.cat([pedestrian, ego_motion(context_spatial)], dim=-1)
+        return self._temporal("pedestrian_gru", self.embed_pedestrian(pedestrian))
+
+    def _alone(self, batch: int, device: torch.device) -> torch.Tensor | None:
+        """Training only: the windows (B,) whose whole neighbourhood, context node and objects, is dropped."""
+        if self.training and self.config.neighbour_dropout > 0 and self.uses_context:
+            return torch.rand(batch, device=device) < self.config.neighbour_dropout
+        return None
+
+    def _object_nodes(self, objects: torch.Tensor, spatial: torch.Tensor, object_mask: torch.Tensor,
+                      object_class: torch.Tensor | None, alone: torch.Tensor | None) -> ObjectNodes:
+        """The object nodes of every frame: their states, which are real (node dropout applied while training)
+        and their standardised spatial vectors."""
+        config = self.config
+        mask = object_mask.bool()
+        if alone is not None:
+            mask = mask & ~alone[:, None, None]
+        if self.training and config.node_dropout > 0:  # drop whole object nodes of whole windows
+            keep = torch.rand(mask.shape[0], 1, mask.shape[2], device=mask.device) >= config.node_dropout
+            mask = mask & keep  # (B, T, N)
+        mask_f = mask.unsqueeze(-1).to(objects.dtype)  # (B, T, N, 1)
+        std_spatial = self._standardise("spatial", spatial) * mask_f  # (B, T, N, 8)
+        state = self.embed_object(self._noisy(self._standardise("objects", objects)))  # (B, T, N, H)
+        if config.features == "with_object_class":
+            if object_class is None:
+                raise ValueError("features with_object_class needs the object_class input")
+            state = state + self.embed_class(object_class.long().clamp(0, config.n_object_classes - 1))
+        return ObjectNodes(state * mask_f, mask, mask_f, std_spatial)
+
+    def _union(self, found: ObjectNodes) -> torch.Tensor:
+        """Concat's union node (B, T, H): pooled object states and spatial vectors, embedded."""
+        mean_state, max_state = masked_pool(found.state, found.mask_f)  # (B, T, H) each
+        mean_spatial, max_spatial = masked_pool(found.std_spatial, found.mask_f)  # (B, T, 8) each
+        return self.embed_union(torch.cat([mean_state, max_state, mean_spatial, max_spatial, found.mask_f.mean(2)],
+                                          dim=-1))
+
+    def _context_state(self, context_input: torch.Tensor, alone: torch.Tensor | None) -> torch.Tensor:
+        """The context node's state (B, T, H), zero in the windows whose neighbourhood is dropped."""
+        context_state = self._temporal("context_gru", context_input)
+        if alone is not None:
+            context_state = context_state * (~alone).to(context_state.dtype)[:, None, None]
+        return context_state
+
+    def _graph(self, pedestrian_state: torch.Tensor, context_state: torch.Tensor | None, found: ObjectNodes | None,
+               spatial: torch.Tensor, context_spatial: torch.Tensor,
+               alone: torch.Tensor | None) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+        """Graph convolution over each frame's graph -> the rows the aggregating GRU reads (the refined
+        pedestrian and context rows, the pooled objects with the extra context GRU, the pedestrian's own state
+        with the skip), and `edge_weights` where the graph has edges."""
+        config = self.config
+        nodes = [pedestrian_state.unsqueeze(2)]  # node rows of X: (B, T, 1, H) each, objects (B, T, N, H)
+        if context_state is not None:
             nodes.append(context_state.unsqueeze(2))
-        if self.uses_objects:
-            nodes.append(object_state)
+        if found is not None:
+            nodes.append(found.state)
         nodes = torch.cat(nodes, dim=2)  # (B, T, M, H), M = 1, 2 or N+2
+        out: dict[str, torch.Tensor] = {}
+        adjacency = None
         if self.has_edges:
-            values = F.relu(self.edge_object(object_state))  # (B, T, N, E)
-            keys = pedestrian_state.unsqueeze(2).expand(-1, -1, objects.shape[2], -1)  # (B, T, N, H)
-            object_weights = self._edge_function(keys, std_spatial, values) * mask.to(objects.dtype)  # (B, T, N)
-            context_weight = self._edge_function(pedestrian_state, self._standardise(
-                "context_spatial", context_spatial), F.relu(self.edge_context(context_state)))  # (B, T)
-            if alone is not None:
-                context_weight = context_weight * (~alone).to(context_weight.dtype)[:, None]
-            edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (B, T, N+1)
-            out["edge_weights"] = edge_weights
-            if config.graph_type == "fully_connected":
-                pairs = self._pair_weights(context_state, object_state, spatial * mask_f, context_spatial)
-                adjacency = build_full_adjacency(edge_weights, pairs, mask)
-            else:
-                adjacency = build_adjacency(edge_weights, mask)
-            adjacency = normalise_adjacency(adjacency, config.adjacency_norm)  # (B, T, N+2, N+2)
+            adjacency, out["edge_weights"] = self._adjacency(pedestrian_state, context_state, found, spatial,
+                                                             context_spatial, alone)
         if self.has_graph:
             for layer in range(config.graph_layers):
                 nodes = nodes if adjacency is None else adjacency @ nodes  # a lone pedestrian: A = [1]
@@ -269,12 +307,38 @@ class GraphIntentModel(StandardisedModel):
         if self.uses_context:
             parts.append(nodes[:, :, 1])
         if config.context_gru:
-            refined_objects, _ = masked_pool(nodes[:, :, 2:], mask_f)  # (B, T, H)
+            refined_objects, _ = masked_pool(nodes[:, :, 2:], found.mask_f)  # (B, T, H)
             parts.append(self.extra_context_gru(refined_objects)[0])
         if config.pedestrian_skip:  # the pedestrian's own state, undiluted by its neighbours
             parts.append(pedestrian_state)
-        refined = self.dropout(torch.cat(parts, dim=-1))  # (B, T, width)
+        return parts, out
 
+    def _adjacency(self, pedestrian_state: torch.Tensor, context_state: torch.Tensor, found: ObjectNodes,
+                   spatial: torch.Tensor, context_spatial: torch.Tensor,
+                   alone: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The normalised adjacency (B, T, N+2, N+2) from the edge function, and the pedestrian's edge weights
+        (B, T, N+1) to the context node and each object."""
+        config = self.config
+        values = F.relu(self.edge_object(found.state))  # (B, T, N, E)
+        keys = pedestrian_state.unsqueeze(2).expand(-1, -1, found.state.shape[2], -1)  # (B, T, N, H)
+        object_weights = self._edge_function(keys, found.std_spatial, values) * found.mask.to(found.mask_f.dtype)
+        context_weight = self._edge_function(pedestrian_state, self._standardise(
+            "context_spatial", context_spatial), F.relu(self.edge_context(context_state)))  # (B, T)
+        if alone is not None:
+            context_weight = context_weight * (~alone).to(context_weight.dtype)[:, None]
+        edge_weights = torch.cat([context_weight.unsqueeze(-1), object_weights], dim=-1)  # (B, T, N+1)
+        if config.graph_type == "fully_connected":
+            pairs = self._pair_weights(context_state, found.state, spatial * found.mask_f, context_spatial)
+            adjacency = build_full_adjacency(edge_weights, pairs, found.mask)
+        else:
+            adjacency = build_adjacency(edge_weights, found.mask)
+        return normalise_adjacency(adjacency, config.adjacency_norm), edge_weights
+
+    def _heads(self, refined: torch.Tensor, context: torch.Tensor, context_spatial: torch.Tensor,
+               horizon: int) -> dict[str, torch.Tensor]:
+        """The aggregating GRU (or MLP) over the refined rows, then the future, observed and auxiliary heads."""
+        config = self.config
+        out: dict[str, torch.Tensor] = {}
         if config.temporal:
             aggregated, last = self.aggregate_gru(refined)  # (B, T, H), (1, B, H)
             seed = last.transpose(0, 1).expand(-1, horizon, -1)  # (B, K, H)
@@ -295,10 +359,9 @@ class GraphIntentModel(StandardisedModel):
             aggregated = self.aggregate_mlp(refined)  # (B, T, H)
             pooled = aggregated.mean(1) if config.temporal_pool == "mean" else aggregated[:, -1]  # (B, H)
             future_logits = self.future_direct_head(self.dropout(pooled))[:, :horizon]  # (B, K)
-        result = {
+        return {
             "future_logits": future_logits,
             "observed_logits": self._observed_logits(aggregated, context_spatial),  # (B, T)
             "aux_logits": self.aux_head(aggregated),  # (B, T, n_aux)
+            **out,
         }
-        result.update(out)
-        return result

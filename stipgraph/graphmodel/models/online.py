@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from stipgraph.graphmodel.models.graph import GraphIntentModel
+from stipgraph.graphmodel.models.graph import GraphIntentModel, ObjectNodes
 from stipgraph.graphmodel.models.layers import (
     build_full_adjacency,
     masked_pool,
@@ -302,7 +302,8 @@ class OnlineGraphStep(nn.Module):
         return F.relu(own + F.linear(motion, linear.weight[:, width:]))
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Inputs in `input_names` order -> outputs in `output_names` order (see the class docstring)."""
+        """Inputs in `input_names` order -> outputs in `output_names` order (see the class docstring). The parts
+        are those of `GraphIntentModel.forward`, for one frame of every chain."""
         named = dict(zip(self.input_names, inputs))
         model, config = self.model, self.config
         row, state = named["row"], named["state"]
@@ -311,45 +312,77 @@ class OnlineGraphStep(nn.Module):
         hidden = {name: state[:, :, index] for index, name in enumerate(self.grus)}
         new: dict[str, torch.Tensor] = {}
         context_spatial = named.get("context_spatial")
-        history = named.get("box_history")
-        if history is not None:
-            first_row = (row == 0).view(-1, 1, 1)
-            history = torch.where(first_row, context_spatial.unsqueeze(1).expand_as(history), history)
-        rows = None if history is None else torch.cat([history, context_spatial.unsqueeze(1)], dim=1)  # (P, L + 1, 8)
-
-        pedestrian = self._pedestrian_input(named["pedestrian"], rows, age)  # (P, 1 or C, H)
-        if "pedestrian_gru" in hidden:
-            new["pedestrian_gru"] = _gru_cell(model.pedestrian_gru, _input_gates(model.pedestrian_gru, pedestrian),
-                                              hidden["pedestrian_gru"])
-            pedestrian_state = new["pedestrian_gru"]  # (P, C, H)
-        else:
-            pedestrian_state = pedestrian.expand(-1, self.chains, -1)
+        rows = self._box_rows(row, named.get("box_history"), context_spatial)  # (P, L + 1, 8) or None
+        pedestrian_state = self._pedestrian_state(named["pedestrian"], rows, age, hidden, new)  # (P, C, H)
+        context_input = None
         if model.uses_context:
             context_input = model.embed_context(model._standardise("context", named["context"]))  # (P, H)
-        object_state = mask = mask_f = std_spatial = None
+        found = None
         if model.uses_objects:
-            mask = named["object_mask"].bool()  # (P, N)
-            mask_f = mask.unsqueeze(-1).to(pedestrian_state.dtype)  # (P, N, 1)
-            std_spatial = model._standardise("spatial", named["spatial"]) * mask_f  # (P, N, 8)
-            object_state = model.embed_object(model._standardise("objects", named["objects"]))  # (P, N, H)
-            if config.features == "with_object_class":
-                classes = named["object_class"].long().clamp(0, config.n_object_classes - 1)
-                object_state = object_state + model.embed_class(classes)
-            object_state = object_state * mask_f
+            found = self._object_nodes(named, pedestrian_state.dtype)
             if config.model == "concat":
-                frame_mask = mask_f.unsqueeze(1)  # (P, 1, N, 1): one frame in the model's layout
-                mean_state, max_state = masked_pool(object_state.unsqueeze(1), frame_mask)  # (P, 1, H) each
-                mean_spatial, max_spatial = masked_pool(std_spatial.unsqueeze(1), frame_mask)  # (P, 1, 8) each
-                union = torch.cat([mean_state, max_state, mean_spatial, max_spatial, frame_mask.mean(2)], dim=-1)
-                context_input = context_input + model.embed_union(union).squeeze(1)
+                context_input = context_input + self._union(found)
         context_state = None
         if model.uses_context:
             new["context_gru"] = _gru_cell(model.context_gru, _input_gates(model.context_gru, context_input).unsqueeze(1),
                                            hidden["context_gru"])
             context_state = new["context_gru"]  # (P, C, H)
-
+        object_state, mask, mask_f, std_spatial = found if found is not None else (None, None, None, None)
         parts, pending = self._graph(pedestrian_state, context_state, object_state, mask, mask_f, std_spatial,
                                      named.get("spatial"), context_spatial)
+        aggregated = self._aggregate(parts, pending, pedestrian_state, hidden, new)  # (P, C, H)
+        next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
+        last = aggregated.gather(1, read.view(-1, 1, 1).expand(-1, 1, self.hidden)).squeeze(1)  # (P, H): oldest chain
+        future_logits = self._heads(last, rows, age, read, context_spatial, named.get("context"))
+        outputs = (future_logits, complete, next_state)
+        if rows is not None:
+            outputs += (rows[:, 1:],)
+        return outputs
+
+    @staticmethod
+    def _box_rows(row: torch.Tensor, history: torch.Tensor | None,
+                  context_spatial: torch.Tensor | None) -> torch.Tensor | None:
+        """The context_spatial rows (P, L + 1, 8) the motion inputs and the wide path read, this frame's last
+        (a track's first row fills its history with itself); None where the step keeps no box history."""
+        if history is None:
+            return None
+        first_row = (row == 0).view(-1, 1, 1)
+        history = torch.where(first_row, context_spatial.unsqueeze(1).expand_as(history), history)
+        return torch.cat([history, context_spatial.unsqueeze(1)], dim=1)
+
+    def _pedestrian_state(self, pedestrian: torch.Tensor, rows: torch.Tensor | None, age: torch.Tensor,
+                          hidden: dict[str, torch.Tensor], new: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The pedestrian node's state of every chain (P, C, H), through the pedestrian GRU where it has one."""
+        model = self.model
+        embedded = self._pedestrian_input(pedestrian, rows, age)  # (P, 1 or C, H)
+        if "pedestrian_gru" not in hidden:
+            return embedded.expand(-1, self.chains, -1)
+        new["pedestrian_gru"] = _gru_cell(model.pedestrian_gru, _input_gates(model.pedestrian_gru, embedded),
+                                          hidden["pedestrian_gru"])
+        return new["pedestrian_gru"]
+
+    def _object_nodes(self, named: dict[str, torch.Tensor], dtype: torch.dtype) -> ObjectNodes:
+        """This frame's object nodes (P, N, ...), as `GraphIntentModel._object_nodes` forms them in eval."""
+        model, config = self.model, self.config
+        mask = named["object_mask"].bool()  # (P, N)
+        mask_f = mask.unsqueeze(-1).to(dtype)  # (P, N, 1)
+        std_spatial = model._standardise("spatial", named["spatial"]) * mask_f  # (P, N, 8)
+        state = model.embed_object(model._standardise("objects", named["objects"]))  # (P, N, H)
+        if config.features == "with_object_class":
+            state = state + model.embed_class(named["object_class"].long().clamp(0, config.n_object_classes - 1))
+        return ObjectNodes(state * mask_f, mask, mask_f, std_spatial)
+
+    def _union(self, found: ObjectNodes) -> torch.Tensor:
+        """Concat's union node (P, H) of this frame, as `GraphIntentModel._union` forms it."""
+        frame = ObjectNodes(found.state.unsqueeze(1), found.mask, found.mask_f.unsqueeze(1),
+                            found.std_spatial.unsqueeze(1))  # one frame in the model's layout
+        return self.model._union(frame).squeeze(1)
+
+    def _aggregate(self, parts: list[torch.Tensor], pending: torch.Tensor | None, pedestrian_state: torch.Tensor,
+                   hidden: dict[str, torch.Tensor], new: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The aggregating GRU's next state (P, C, H) over the refined rows (the extra context GRU and the
+        pedestrian skip beside them), the last graph weight folded into its input projection."""
+        model, config = self.model, self.config
         if config.context_gru:
             refined_objects = parts.pop()  # (P, C, H)
             new["extra_context_gru"] = _gru_cell(model.extra_context_gru,
@@ -361,12 +394,15 @@ class OnlineGraphStep(nn.Module):
         refined = torch.cat(parts, dim=-1)  # (P, C, width)
         aggregate = model.aggregate_gru
         input_weight = aggregate.weight_ih_l0 if pending is None else _folded(aggregate.weight_ih_l0, pending)
-        aggregated = _gru_cell(aggregate, _rows_linear(refined, input_weight, aggregate.bias_ih_l0),
-                               hidden["aggregate_gru"])
-        new["aggregate_gru"] = aggregated
-        next_state = torch.stack([new[name] for name in self.grus], dim=2)  # (P, C, G, H)
+        new["aggregate_gru"] = _gru_cell(aggregate, _rows_linear(refined, input_weight, aggregate.bias_ih_l0),
+                                         hidden["aggregate_gru"])
+        return new["aggregate_gru"]
 
-        last = aggregated.gather(1, read.view(-1, 1, 1).expand(-1, 1, self.hidden)).squeeze(1)  # (P, H): oldest chain
+    def _heads(self, last: torch.Tensor, rows: torch.Tensor | None, age: torch.Tensor, read: torch.Tensor,
+               context_spatial: torch.Tensor | None, context: torch.Tensor | None) -> torch.Tensor:
+        """The future logits (P, K) of the chain read out: the prediction GRU unrolled from its aggregated
+        state `last` (P, H), the head, and the wide path's shifts."""
+        model, config = self.model, self.config
         if torch.onnx.is_in_onnx_export():  # one fused GRU node in ONNX, faster there than the unrolled steps
             seed = last.unsqueeze(1).expand(-1, config.horizon_frames, -1).contiguous()  # (P, K, H)
             future, _ = model.prediction_gru(seed, last.unsqueeze(0))  # (P, K, H)
@@ -376,20 +412,14 @@ class OnlineGraphStep(nn.Module):
         shift = None
         if model.wide is not None:  # no history when T is 1
             window_rows = context_spatial.unsqueeze(1) if rows is None else rows
-            shift = model.wide_shift(self._read_summary(window_rows, age, read), named.get("context"))
+            shift = model.wide_shift(self._read_summary(window_rows, age, read), context)
         if config.future_head == "switching":
             now, hazards = model.observed_head(last), _rows_linear(future, *head)  # (P, 1), (P, K, 2)
             if shift is not None:
                 now, hazards = now + shift[0], hazards + shift[1]
-            future_logits = switching_logits(now, hazards)
-        else:
-            future_logits = _rows_linear(future, *head).squeeze(-1)  # (P, K)
-            if shift is not None:
-                future_logits = future_logits + shift[1]
-        outputs = (future_logits, complete, next_state)
-        if rows is not None:
-            outputs += (rows[:, 1:],)
-        return outputs
+            return switching_logits(now, hazards)
+        future_logits = _rows_linear(future, *head).squeeze(-1)  # (P, K)
+        return future_logits if shift is None else future_logits + shift[1]
 
     def _read_summary(self, rows: torch.Tensor, age: torch.Tensor, read: torch.Tensor) -> torch.Tensor:
         """`window_summary` (P, SUMMARY_DIM) of the window read out, from the context_spatial `rows` (P, L + 1, 8),
