@@ -67,6 +67,9 @@ class ContextSpec:
     divided by their scale; `person_count_scale` divides the number of annotated person boxes
     in the frame. `derive`, if set, computes per-frame arrays from the whole video that are
     looked up before `Video.context` (so it can replace a reader's array by a causal version).
+    `inputs` names the per-frame arrays `derive` reads; `passive` and `passive_scene` the values
+    the dataset's reader records that no column reads (the online predictor accepts and ignores
+    them, and refuses any other name).
     """
 
     binary: tuple[str, ...] = ()
@@ -77,6 +80,9 @@ class ContextSpec:
     known_flags: tuple[str, ...] = ()
     derive: Callable[[Video], dict[str, np.ndarray]] | None = None  # extra (or replaced) per-frame values
     lookback: Callable[[float], int] | None = None  # fps -> earlier frames `derive` reads for one frame's values
+    inputs: tuple[str, ...] = ()
+    passive: tuple[str, ...] = ()
+    passive_scene: tuple[str, ...] = ()
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -99,6 +105,7 @@ def jaad_context_spec() -> ContextSpec:
         categorical=tuple((name, tuple(vocabularies[name])) for name in ("traffic_light", "vehicle_action")),
         scene_categorical=(("road_type", tuple(vocabularies["road_type"])),),
         known_flags=("traffic_known", "vehicle_known"),
+        passive_scene=("time_of_day", "weather", "location"),
     )
 
 
@@ -115,7 +122,9 @@ def pie_context_spec() -> ContextSpec:
     situation), GPS speed (a copy of OBD speed), accX/Y/Z, gyroX/Y/Z, pitch and roll (units not
     documented; speed and heading changes carry the ego motion in known units).
     """
-    vocabularies = load_manifest("pie")["vocabularies"]
+    manifest = load_manifest("pie")
+    vocabularies = manifest["vocabularies"]
+    inputs = ("obd_speed", "heading_angle")
     return ContextSpec(
         binary=("ped_crossing", "ped_sign", "stop_sign"),
         categorical=tuple((name, tuple(vocabularies[name])) for name in ("traffic_light", "vehicle_action")),
@@ -127,6 +136,8 @@ def pie_context_spec() -> ContextSpec:
         known_flags=("traffic_known", "vehicle_known"),
         derive=ego_motion_context,
         lookback=ego_motion_lookback,
+        inputs=inputs,
+        passive=tuple(name for name in manifest["obd_fields"].values() if name not in inputs),
     )
 
 
@@ -140,15 +151,15 @@ def stip_context_spec() -> ContextSpec:
     the stretches the annotators chose, so nearly every target frame lies in one). STIP has no
     traffic or ego-vehicle annotation.
     """
-    return ContextSpec()
+    return ContextSpec(passive=("annotated", "segment"), passive_scene=("segments",))
 
 
 def manifest_context_spec(dataset: str) -> ContextSpec:
     """A spec from the `context` block of `data_manifest/<dataset>.json`.
 
     The block holds `binary` (names), `categorical` and `scene_categorical` (name -> vocabulary
-    name in `vocabularies`), `scalar` (name -> scale), optional `person_count_scale` and
-    `known_flags`: enough for a new dataset to add float context such as OBD speed without code.
+    name in `vocabularies`), `scalar` (name -> scale), optional `person_count_scale`,
+    `known_flags`, `passive` and `passive_scene`: enough for a new dataset to add float context such as OBD speed without code.
     """
     manifest = _manifest(dataset)
     block = manifest.get("context")
@@ -167,6 +178,8 @@ def manifest_context_spec(dataset: str) -> ContextSpec:
         ),
         person_count_scale=float(block.get("person_count_scale", 10.0)),
         known_flags=tuple(block.get("known_flags", ())),
+        passive=tuple(block.get("passive", ())),
+        passive_scene=tuple(block.get("passive_scene", ())),
     )
 
 

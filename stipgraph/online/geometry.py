@@ -19,6 +19,7 @@ from stipgraph.extract.geometry import (
     LONG_LAG_FRAMES,
     OBJECT_CLASSES,
     PEDESTRIAN_FIELDS,
+    ContextSpec,
     NodeTable,
     box_motion,
     canvas_boxes,
@@ -27,7 +28,16 @@ from stipgraph.extract.geometry import (
     object_nodes,
     pedestrian_features,
 )
-from stipgraph.online.inputs import FrameFeatures, FrameObject, Pedestrian, checked_box, class_id
+from stipgraph.online.inputs import (
+    CheckedFrame,
+    FrameFeatures,
+    FrameObject,
+    Pedestrian,
+    check_objects,
+    check_pedestrians,
+    is_integer,
+    is_number,
+)
 
 HISTORY_ROWS = LONG_LAG_FRAMES + 1
 """Rows of a track the geometry features of its latest row read (the longest lag and the row itself)."""
@@ -51,21 +61,43 @@ class BoxHistory:
         return frames, boxes, occlusion
 
 
-def encode_values(values: Mapping[str, Any], vocabularies: Mapping[str, Sequence[str]], record: str) -> dict[str, float]:
-    """Context or scene values as the readers encode them: a categorical value given as a word becomes its
-    code in the vocabulary; numbers pass (as float)."""
+def check_values(values: Any, spec: ContextSpec, scene: bool, record: str) -> dict[str, float]:
+    """Frame context (or, with `scene`, video-level) values as the readers encode them, else an InputError
+    naming the value: a name the dataset's reader records, categorical values as codes (-1 unknown) or
+    vocabulary words, flags 0 or 1, other values finite numbers. Values no column reads are left out."""
+    what = "scene" if scene else "context"
+    if values is None:
+        return {}
+    if not isinstance(values, Mapping):
+        raise InputError(f"{what} is a {type(values).__name__}, expected a mapping of names to values", record=record)
+    categorical = dict(spec.scene_categorical if scene else spec.categorical)
+    flags = () if scene else spec.binary + spec.known_flags
+    numeric = () if scene else tuple(name for name, _ in spec.scalar) + spec.inputs
+    passive = spec.passive_scene if scene else spec.passive
     encoded = {}
     for name, value in values.items():
-        if isinstance(value, str):
-            vocabulary = vocabularies.get(name)
-            if vocabulary is None or value not in vocabulary:
-                known = list(vocabulary) if vocabulary is not None else "a number"
-                raise InputError(f"{name} is {value!r}, expected one of {known}", record=record)
-            value = list(vocabulary).index(value)
-        try:
-            encoded[name] = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"{name} is {value!r}, not a number or a vocabulary word", record=record) from None
+        if name in categorical:
+            vocabulary = list(categorical[name])
+            if isinstance(value, str) and value in vocabulary:
+                value = vocabulary.index(value)
+            elif not is_integer(value) or not -1 <= value < len(vocabulary):
+                raise InputError(f"{name} is {value!r}, expected one of {vocabulary} or its code "
+                                 f"(-1..{len(vocabulary) - 1}, -1 unknown)", record=record)
+        elif name in flags:
+            if not (is_integer(value) or isinstance(value, (bool, np.bool_))) or value not in (0, 1):
+                raise InputError(f"{name} is {value!r}, expected 0 or 1", record=record)
+        elif name in numeric:
+            if not is_number(value):
+                raise InputError(f"{name} is {value!r}, expected a finite number", record=record)
+        elif name in passive:
+            if not (isinstance(value, str) or is_number(value) or is_integer(value)):
+                raise InputError(f"{name} is {value!r}, expected a number or a word", record=record)
+            continue
+        else:
+            known = sorted(set(categorical) | set(flags) | set(numeric) | set(passive))
+            raise InputError(f"{name!r} is not a {what} value of this dataset; known: {', '.join(known) or 'none'}",
+                             record=record)
+        encoded[name] = float(value)
     return encoded
 
 
@@ -89,19 +121,22 @@ class GeometryFeatures:
         self.patience = int(patience)
         self.spec = context_spec(dataset)
         self.lookback = int(self.spec.lookback(self.fps)) if self.spec.lookback is not None else 0
-        words = {name: vocabulary for name, vocabulary in self.spec.categorical + self.spec.scene_categorical}
-        self.vocabularies = words
         spec = self.spec
-        self.context_names = spec.binary + tuple(name for name, _ in spec.categorical + spec.scalar) + spec.known_flags
+        self.context_names = (spec.binary + tuple(name for name, _ in spec.categorical + spec.scalar) + spec.known_flags
+                              + spec.inputs)
         self.reset()
+
+    def check_scene(self, scene: Mapping[str, Any] | None) -> dict[str, int]:
+        """A video's scene values encoded (see `check_values`); changes nothing."""
+        return {name: int(value) for name, value in check_values(scene, self.spec, True, "scene").items()}
 
     def reset(self, scene: Mapping[str, Any] | None = None) -> None:
         """Forget every track and frame; `scene` holds the next video's video-level values (e.g. road_type)."""
+        encoded = self.check_scene(scene)
         self.people: dict[str, BoxHistory] = {}
         self.things: dict[str, BoxHistory] = {}
         self.context_rows: deque[tuple[int, dict[str, float]]] = deque()
-        self.scene = {name: int(value) for name, value in encode_values(scene or {}, self.vocabularies,
-                                                                          "scene").items()}
+        self.scene = encoded
 
     def drop(self, track_id: str) -> None:
         """Forget a pedestrian track (it vanished): a later box with its id starts a new track."""
@@ -112,9 +147,9 @@ class GeometryFeatures:
         for key in stale:
             del self.things[key]
 
-    def _context_row(self, frame: int, context: Mapping[str, Any], persons: int) -> np.ndarray:
+    def _context_row(self, frame: int, context: dict[str, float], persons: int) -> np.ndarray:
         record = f"frame {frame}"
-        self.context_rows.append((frame, encode_values(context, self.vocabularies, record)))
+        self.context_rows.append((frame, context))
         while self.context_rows and frame - self.context_rows[0][0] > self.lookback:
             self.context_rows.popleft()
         first = self.context_rows[0][0]
@@ -129,15 +164,21 @@ class GeometryFeatures:
         video = Video(record, count, self.width, self.height, self.fps, people, context=arrays, scene=self.scene)
         return context_features(video, self.spec)[-1]
 
-    def frame(self, frame: int, pedestrians: Sequence[Pedestrian], objects: Sequence[FrameObject] = (),
-              context: Mapping[str, Any] | None = None, image: np.ndarray | None = None) -> FrameFeatures:
-        """The feature rows of one frame (frames strictly increasing; `image` is not read in this mode)."""
+    def check(self, frame: int, pedestrians: Sequence[Pedestrian], objects: Sequence[FrameObject] = (),
+              context: Mapping[str, Any] | None = None, image: np.ndarray | None = None) -> CheckedFrame:
+        """One frame's inputs checked and encoded (`image` is not read in this mode), or an InputError;
+        changes nothing."""
+        return CheckedFrame(frame, check_pedestrians(pedestrians, frame, self.width, self.height),
+                            check_objects(objects, frame, self.width, self.height, OBJECT_CLASSES),
+                            check_values(context, self.spec, False, f"frame {frame}"))
+
+    def frame(self, checked: CheckedFrame) -> FrameFeatures:
+        """The feature rows of one checked frame (frames strictly increasing)."""
+        frame = checked.frame
         width, height, fps = self.width, self.height, self.fps
         boxes, canvas, motion, classes = [], [], [], []
         rows = []
-        for pedestrian in pedestrians:
-            record = f"frame {frame} pedestrian {pedestrian.track_id!r}"
-            box = checked_box(pedestrian.box, width, height, record)
+        for pedestrian, box in checked.pedestrians:
             history = self.people.setdefault(pedestrian.track_id, BoxHistory())
             history.add(frame, box, int(pedestrian.occlusion))
             frames, track_boxes, occlusion = history.arrays()
@@ -147,11 +188,9 @@ class GeometryFeatures:
             canvas.append(canvas_boxes(box, float(pedestrian.x_offset))[0])
             classes.append(0)
         self._prune_objects(frame)
-        persons = len(pedestrians)
-        for index, obj in enumerate(objects):
-            record = f"frame {frame} object {obj.track_id if obj.track_id is not None else index}"
-            box = checked_box(obj.box, width, height, record)
-            classes.append(class_id(obj.kind, OBJECT_CLASSES, record))
+        count_pedestrians = persons = len(checked.pedestrians)
+        for obj, box, kind in checked.objects:
+            classes.append(kind)
             persons += int(obj.kind == "person")
             canvas.append(canvas_boxes(box, float(obj.x_offset))[0])
             if obj.track_id is None:
@@ -167,10 +206,10 @@ class GeometryFeatures:
                           np.asarray(classes, np.int16))
         at = np.array([frame], dtype=np.int64)
         nodes = [object_nodes(table, i, at, table.boxes[i : i + 1], table.motion[i : i + 1], width, height,
-                              self.max_objects) for i in range(len(pedestrians))]
+                              self.max_objects) for i in range(count_pedestrians)]
         return FrameFeatures(
-            pedestrian=np.asarray(rows, np.float32).reshape(len(pedestrians), len(PEDESTRIAN_FIELDS)),
-            context=self._context_row(frame, context or {}, persons).astype(np.float32),
+            pedestrian=np.asarray(rows, np.float32).reshape(count_pedestrians, len(PEDESTRIAN_FIELDS)),
+            context=self._context_row(frame, checked.context, persons).astype(np.float32),
             boxes=np.asarray(boxes, np.float32).reshape(-1, 4),
             objects=[node["object_features"] for node in nodes],
             spatial=[node["object_spatial"] for node in nodes],

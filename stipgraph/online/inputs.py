@@ -1,10 +1,13 @@
-"""The online predictor's per-frame inputs (pedestrians, objects) -> checked arrays; its per-pedestrian output."""
+"""The online predictor's per-frame inputs (pedestrians, objects, sizes, frame numbers) -> checked arrays, or
+an InputError before anything changes; its per-pedestrian output."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import numbers
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -14,7 +17,7 @@ from stipgraph.errors import InputError
 @dataclass(frozen=True)
 class Pedestrian:
     """One tracked pedestrian in one frame: a track id the tracker keeps, a box x1, y1, x2, y2 in pixels
-    (clipped to the image, as the dataset readers clip annotations), its occlusion (0 none, 1 part,
+    (clipped to the image, and left out when entirely outside it, as the dataset readers take annotations), its occlusion (0 none, 1 part,
     2 full; trackers without one leave 0) and, for STIP's side cameras, the x offset of its camera
     on the joint canvas (geometry mode)."""
 
@@ -57,39 +60,127 @@ class Prediction:
     extra: dict = field(default_factory=dict)
 
 
-def checked_box(box: Sequence[float], width: int, height: int, record: str) -> np.ndarray:
-    """A box as float32 (4,) clipped to the image; not four finite numbers with x1 <= x2, y1 <= y2 is an InputError."""
+MAX_FRAME = 2**31 - 1
+"""The largest frame number (the cache stores frames as int32)."""
+MAX_IMAGE_SIDE = 100_000
+"""The largest image side in pixels, the readers' bound."""
+
+
+def is_integer(value: Any) -> bool:
+    """An integer (Python's or numpy's), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def is_number(value: Any) -> bool:
+    """A finite real number (integer or float, Python's or numpy's), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
+
+
+def check_image_size(width: Any, height: Any, fps: Any) -> tuple[int, int, float]:
+    """Width and height as positive integers (at most MAX_IMAGE_SIDE) and fps as a finite positive rate,
+    else an InputError naming the argument (OpenCV reports 0 fps for many streams: pass the camera's)."""
+    for name, value in (("width", width), ("height", height)):
+        if not is_integer(value) or not 1 <= value <= MAX_IMAGE_SIDE:
+            raise InputError(f"{name} is {value!r}, expected a whole number of pixels in 1..{MAX_IMAGE_SIDE}")
+    if not is_number(fps) or fps <= 0:
+        raise InputError(f"fps is {fps!r}, expected a finite frame rate > 0 (a stream that reports 0 fps has "
+                         "none: pass the camera's rate, or None for the training cache's)")
+    return int(width), int(height), float(fps)
+
+
+def check_frame_number(frame: Any, last_frame: int | None) -> int:
+    """A frame number as an int in 0..MAX_FRAME after `last_frame`, else an InputError."""
+    if not is_integer(frame) or not 0 <= frame <= MAX_FRAME:
+        raise InputError(f"frame is {frame!r}, expected a whole number in 0..{MAX_FRAME}")
+    frame = int(frame)
+    if last_frame is not None and frame <= last_frame:
+        raise InputError(f"frame {frame} does not come after frame {last_frame}; call reset() for a new video")
+    return frame
+
+
+def reader_box(box: Any, width: int, height: int, record: str) -> np.ndarray | None:
+    """A box as the dataset readers take it: float32 (4,) clipped to the image, None when clipping leaves
+    a side under a pixel (entirely outside); not four finite numbers with x1 <= x2, y1 <= y2 is an InputError."""
     try:
-        values = np.asarray(box, dtype=np.float64).reshape(-1)
+        values = np.asarray(box)
     except (TypeError, ValueError):
-        raise InputError(f"box {box!r} is not four numbers", record=record) from None
-    if values.shape != (4,) or not np.all(np.isfinite(values)):
-        raise InputError(f"box {box!r} is not four finite numbers x1, y1, x2, y2", record=record)
+        values = None
+    if values is None or values.dtype.kind not in "iuf" or values.shape != (4,):
+        raise InputError(f"box {box!r} is not four numbers x1, y1, x2, y2", record=record)
+    values = values.astype(np.float64)
+    if not np.all(np.isfinite(values)):
+        raise InputError(f"box {values.tolist()} is not four finite numbers x1, y1, x2, y2", record=record)
     if values[2] < values[0] or values[3] < values[1]:
         raise InputError(f"box {values.tolist()} has x2 < x1 or y2 < y1", record=record)
     limits = np.array([width, height, width, height], dtype=np.float64)
-    return np.clip(values, 0.0, limits).astype(np.float32)
+    clipped = np.clip(values, 0.0, limits)
+    if np.any(clipped != values) and (clipped[2] - clipped[0] < 1.0 or clipped[3] - clipped[1] < 1.0):
+        return None
+    return clipped.astype(np.float32)
 
 
-def check_pedestrians(pedestrians: Sequence[Pedestrian], frame: int) -> None:
-    """Distinct string track ids and known occlusion codes, else an InputError naming the frame and track."""
-    seen: set[str] = set()
-    for pedestrian in pedestrians:
+def _check_offset(value: Any, record: str) -> None:
+    if not is_number(value):
+        raise InputError(f"x_offset {value!r} is not a finite number of pixels", record=record)
+
+
+def check_pedestrians(pedestrians: Any, frame: int, width: int, height: int) -> list[tuple[Pedestrian, np.ndarray]]:
+    """The frame's pedestrians with their boxes as the readers take them (one entirely outside the image is
+    left out): Pedestrian records, distinct non-empty string track ids, occlusion 0, 1 or 2, finite x
+    offsets and boxes, else an InputError naming the frame and the pedestrian."""
+    if isinstance(pedestrians, (str, bytes, Mapping)) or not isinstance(pedestrians, Iterable):
+        raise InputError(f"pedestrians is {type(pedestrians).__name__}, expected a list of Pedestrian",
+                         record=f"frame {frame}")
+    kept, seen = [], set()
+    for index, pedestrian in enumerate(pedestrians):
+        if not isinstance(pedestrian, Pedestrian):
+            raise InputError(f"pedestrians[{index}] is a {type(pedestrian).__name__}, not a Pedestrian",
+                             record=f"frame {frame}")
         record = f"frame {frame} pedestrian {pedestrian.track_id!r}"
         if not isinstance(pedestrian.track_id, str) or not pedestrian.track_id:
             raise InputError("track id must be a non-empty string", record=record)
         if pedestrian.track_id in seen:
             raise InputError("track id occurs twice in one frame", record=record)
         seen.add(pedestrian.track_id)
-        if pedestrian.occlusion not in (0, 1, 2):
+        if not is_integer(pedestrian.occlusion) or pedestrian.occlusion not in (0, 1, 2):
             raise InputError(f"occlusion {pedestrian.occlusion!r} is not 0, 1 or 2", record=record)
-        if not isinstance(pedestrian.x_offset, (int, float)) or not math.isfinite(pedestrian.x_offset):
-            raise InputError(f"x_offset {pedestrian.x_offset!r} is not a finite number of pixels", record=record)
+        _check_offset(pedestrian.x_offset, record)
+        box = reader_box(pedestrian.box, width, height, record)
+        if box is not None:
+            kept.append((pedestrian, box))
+    return kept
 
 
-def class_id(kind: str, classes: Sequence[str], record: str) -> int:
+def check_objects(objects: Any, frame: int, width: int, height: int,
+                  classes: Sequence[str]) -> list[tuple[FrameObject, np.ndarray, int]]:
+    """The frame's objects with their boxes as the readers take them and their class ids (an object entirely
+    outside the image is left out): FrameObject records of known kinds, track ids None or distinct non-empty
+    strings, finite x offsets and boxes, else an InputError naming the frame and the object."""
+    if isinstance(objects, (str, bytes, Mapping)) or not isinstance(objects, Iterable):
+        raise InputError(f"objects is {type(objects).__name__}, expected a list of FrameObject",
+                         record=f"frame {frame}")
+    kept, seen = [], set()
+    for index, obj in enumerate(objects):
+        if not isinstance(obj, FrameObject):
+            raise InputError(f"objects[{index}] is a {type(obj).__name__}, not a FrameObject", record=f"frame {frame}")
+        record = f"frame {frame} object {obj.track_id if obj.track_id is not None else index}"
+        if obj.track_id is not None:
+            if not isinstance(obj.track_id, str) or not obj.track_id:
+                raise InputError(f"track id {obj.track_id!r} must be None or a non-empty string", record=record)
+            if obj.track_id in seen:
+                raise InputError("track id occurs twice in one frame", record=record)
+            seen.add(obj.track_id)
+        kind = class_id(obj.kind, classes, record)
+        _check_offset(obj.x_offset, record)
+        box = reader_box(obj.box, width, height, record)
+        if box is not None:
+            kept.append((obj, box, kind))
+    return kept
+
+
+def class_id(kind: Any, classes: Sequence[str], record: str) -> int:
     """The class id of an object kind (its position in the cache's object classes)."""
-    if kind not in classes:
+    if not isinstance(kind, str) or kind not in classes:
         raise InputError(f"object kind {kind!r} is not one of {list(classes)}", record=record)
     return list(classes).index(kind)
 
@@ -105,3 +196,16 @@ class FrameFeatures:
     objects: list[np.ndarray]  # per pedestrian (n_i, Do) float32, nearest first
     spatial: list[np.ndarray]  # per pedestrian (n_i, 8) float32
     object_class: list[np.ndarray]  # per pedestrian (n_i,) int64
+
+
+@dataclass
+class CheckedFrame:
+    """One frame's inputs once checked, nothing changed yet: the pedestrians and objects kept with their
+    boxes (and object class ids), the context values encoded, the image and object masks (visual mode)."""
+
+    frame: int
+    pedestrians: list[tuple[Pedestrian, np.ndarray]]
+    objects: list[tuple[FrameObject, np.ndarray, int]]
+    context: dict[str, float]
+    image: np.ndarray | None = None
+    masks: list[np.ndarray | None] = field(default_factory=list)

@@ -27,7 +27,15 @@ from stipgraph.graphmodel.scoring.calibrate import apply_temperature
 from stipgraph.graphmodel.evaluation.evaluate import current_calibration
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
 from stipgraph.online.geometry import GeometryFeatures
-from stipgraph.online.inputs import FrameFeatures, FrameObject, Pedestrian, Prediction, check_pedestrians
+from stipgraph.online.inputs import (
+    FrameFeatures,
+    FrameObject,
+    Pedestrian,
+    Prediction,
+    check_frame_number,
+    check_image_size,
+    is_integer,
+)
 from stipgraph.online.runtime import OnnxRuntimeStep
 from stipgraph.online.window import WindowBuffer
 
@@ -66,11 +74,10 @@ class OnlinePredictor:
         if run.spec.task_name != "crossing":
             raise InputError(f"the online predictor runs crossing models; {run.spec.name} is of the "
                              f"{run.spec.task_name} task", path=run.run_dir)
-        if patience < 0:
-            raise InputError(f"patience must be >= 0 frames, not {patience}")
+        self.width, self.height, _ = check_image_size(width, height, getattr(features, "fps", 1.0))
+        _check_options(patience, stride, horizon)
         self.run = run
         self.features = features
-        self.width, self.height = int(width), int(height)
         self.patience = int(patience)
         self.obs_frames = int(run.train.obs_frames)
         self.horizon = run.horizon if horizon is None else int(horizon)
@@ -120,7 +127,10 @@ class OnlinePredictor:
         encoders from the identities its cache records (`random` seeds and ImageNet weights from
         `weights` or the torch cache directly; a `stipgraph pretrain` checkpoint from `encoder`)
         and reads the crop settings from the training cache (`cache`, default the path the run
-        recorded). `scene`: video-level values of the first video (e.g. JAAD's road_type)."""
+        recorded). `scene`: video-level values of the first video (e.g. JAAD's road_type). Every argument
+        is checked before the run is read: a bad one is an InputError naming it."""
+        check_image_size(width, height, 1.0 if fps is None else fps)
+        _check_options(patience, stride, horizon)
         run = rundir.load_run(Path(checkpoint), device=device)
         identity = run.config["cache"]
         fps = float(run.config.get("fps") or 30.0) if fps is None else float(fps)
@@ -141,7 +151,9 @@ class OnlinePredictor:
         return self.step is not None
 
     def reset(self, scene: Mapping[str, Any] | None = None) -> None:
-        """Forget every track and frame: the next `update` starts a new video with these scene values."""
+        """Forget every track and frame: the next `update` starts a new video with these scene values (checked
+        first: bad ones are an InputError and the predictor is left as it was)."""
+        self.features.check_scene(scene)
         self.features.reset(scene)
         for track_id in list(self.tracks):
             self._drop(track_id)
@@ -176,19 +188,20 @@ class OnlinePredictor:
         `context`: the frame's context values by the names the dataset's reader uses (JAAD:
         the traffic flags, traffic_light, vehicle_action, traffic_known, vehicle_known; PIE adds
         obd_speed and heading_angle); `image`: (H, W, 3) uint8 RGB, visual mode only.
+
+        Every argument is checked before anything changes: a refused call raises an InputError naming the
+        argument and leaves the predictor as it was, so the stream can carry on. A box entirely outside the
+        image is left out, as the readers leave it out (no forecast for that pedestrian at this frame).
         """
-        frame = int(frame)
-        if self.last_frame is not None and frame <= self.last_frame:
-            raise InputError(f"frame {frame} does not come after frame {self.last_frame}; call reset() for a new video")
-        pedestrians = list(pedestrians)
-        check_pedestrians(pedestrians, frame)
-        present = {p.track_id for p in pedestrians}
+        frame = check_frame_number(frame, self.last_frame)
+        checked = self.features.check(frame, pedestrians, objects, context, image)
+        present = {p.track_id for p, _ in checked.pedestrians}
         unseen = {track_id: frame - state.last_frame - (track_id in present) for track_id, state in self.tracks.items()}
         for track_id in [track_id for track_id, frames in unseen.items() if frames > self.patience]:
             self._drop(track_id)  # unseen for more than `patience` frames: gone (if back now, a new track)
-        features = self.features.frame(frame, pedestrians, list(objects), context or {}, image)
+        features = self.features.frame(checked)
         self.last_frame = frame
-        ids = [p.track_id for p in pedestrians]
+        ids = [p.track_id for p, _ in checked.pedestrians]
         for track_id in ids:
             if track_id not in self.tracks:
                 self.tracks[track_id] = TrackState(self._slot() if self.step is not None else -1)
@@ -243,6 +256,15 @@ class OnlinePredictor:
         if self.step.history:
             self._histories[slots] = out[3]
         return out[0][:, : self.horizon].double().cpu().numpy(), out[1].cpu().numpy()
+
+
+def _check_options(patience: Any, stride: Any, horizon: Any) -> None:
+    """Patience a whole number of frames >= 0, stride and horizon whole numbers (their ranges need the run)."""
+    if not is_integer(patience) or patience < 0:
+        raise InputError(f"patience is {patience!r}, expected a whole number of frames >= 0")
+    for name, value in (("stride", stride), ("horizon", horizon)):
+        if not (is_integer(value) or (name == "horizon" and value is None)):
+            raise InputError(f"{name} is {value!r}, expected a whole number of frames")
 
 
 ENCODER_IDENTITY = re.compile(r"(appearance|mask|segmenter)=(\S+)")

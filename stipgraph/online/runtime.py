@@ -19,6 +19,11 @@ from stipgraph.export import write_onnx
 from stipgraph.graphmodel.models.online import OnlineGraphStep
 
 
+ONNX_TYPES = {"tensor(float)": torch.float32, "tensor(double)": torch.float64, "tensor(bool)": torch.bool,
+              "tensor(int64)": torch.int64}
+"""ONNX tensor types of the step's outputs -> torch dtypes."""
+
+
 def _onnxruntime():
     """The onnxruntime module, or one clear error where it is not installed."""
     if importlib.util.find_spec("onnxruntime") is None:
@@ -42,7 +47,7 @@ class OnnxRuntimeStep:
 
     @classmethod
     def from_file(cls, path: Path, input_names: tuple[str, ...], output_names: tuple[str, ...],
-                  threads: int = 1) -> "OnnxRuntimeStep":
+                  threads: int = 1) -> OnnxRuntimeStep:
         """An exported step file (`stipgraph export --format onnx`) whose inputs are `input_names`, in that order."""
         runner = cls.__new__(cls)
         runner._open(Path(path), input_names, output_names, threads)
@@ -59,6 +64,23 @@ class OnnxRuntimeStep:
         options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
         self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
+    def _empty_outputs(self) -> tuple[torch.Tensor, ...]:
+        """Each output with 0 pedestrians: its other axes as the graph declares them (0 where not fixed)."""
+        declared = {value.name: value for value in self.session.get_outputs()}
+        empty = []
+        for name in self.output_names:
+            value = declared[name]
+            shape = [0] + [size if isinstance(size, int) else 0 for size in value.shape[1:]]
+            dtype = ONNX_TYPES.get(value.type)
+            if dtype is None:
+                raise InputError(f"the exported step's output {name} has type {value.type}, which is not handled")
+            empty.append(torch.zeros(shape, dtype=dtype))
+        return tuple(empty)
+
     def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The step's outputs; a batch of no pedestrians gives empty outputs without calling the runtime (the
+        exported graph takes P >= 1: onnxruntime aborts the process on an empty batch)."""
+        if inputs and inputs[0].shape[0] == 0:
+            return self._empty_outputs()
         feed = {name: np.ascontiguousarray(value.detach().cpu().numpy()) for name, value in zip(self.input_names, inputs)}
         return tuple(torch.from_numpy(value) for value in self.session.run(list(self.output_names), feed))

@@ -23,7 +23,14 @@ from stipgraph.extract.masks import box_mask, context_mask_image, pedestrian_cro
 from stipgraph.extract.segmenters import CLASSES, PERSON, SceneObject
 from stipgraph.extract.visual import DEFAULT_SELF_IOU, select_objects
 from stipgraph.online.geometry import BoxHistory
-from stipgraph.online.inputs import FrameFeatures, FrameObject, Pedestrian, checked_box, class_id
+from stipgraph.online.inputs import (
+    CheckedFrame,
+    FrameFeatures,
+    FrameObject,
+    Pedestrian,
+    check_objects,
+    check_pedestrians,
+)
 
 
 class VisualFeatures:
@@ -42,44 +49,70 @@ class VisualFeatures:
         self.self_iou = float(self_iou)
         self.reset()
 
+    def check_scene(self, scene: Mapping[str, Any] | None) -> dict[str, int]:
+        """Visual features read no scene values: a mapping (or None) is all that is asked; changes nothing."""
+        if scene is not None and not isinstance(scene, Mapping):
+            raise InputError(f"scene is a {type(scene).__name__}, expected a mapping of names to values")
+        return {}
+
     def reset(self, scene: Mapping[str, Any] | None = None) -> None:
         """Forget every track (visual features read no scene values)."""
+        self.check_scene(scene)
         self.people: dict[str, BoxHistory] = {}
 
     def drop(self, track_id: str) -> None:
         self.people.pop(track_id, None)
 
-    def _object(self, obj: FrameObject, index: int, frame: int) -> SceneObject:
-        record = f"frame {frame} object {obj.track_id if obj.track_id is not None else index}"
-        box = checked_box(obj.box, self.width, self.height, record)
-        kind = class_id(obj.kind, CLASSES, record)
+    def _mask(self, obj: FrameObject, index: int, frame: int) -> np.ndarray | None:
+        """An object's mask as a bool (H, W) array (None: none given), else an InputError."""
         if obj.mask is None:
+            return None
+        try:
+            full = np.asarray(obj.mask)
+        except (TypeError, ValueError):
+            full = np.zeros(0)
+        if full.shape != (self.height, self.width) or full.dtype.kind not in "biu":
+            record = f"frame {frame} object {obj.track_id if obj.track_id is not None else index}"
+            raise InputError(f"mask is {full.dtype} {tuple(full.shape)}, expected a bool ({self.height}, "
+                             f"{self.width}) array over the image", record=record)
+        return full.astype(bool)
+
+    def _object(self, obj: FrameObject, box: np.ndarray, kind: int, full: np.ndarray | None) -> SceneObject:
+        tight = None if full is None else tight_mask(full)
+        if tight is None:
             mask, origin = box_mask(box)
         else:
-            full = np.asarray(obj.mask, dtype=bool)
-            if full.shape != (self.height, self.width):
-                raise InputError(f"mask has shape {tuple(full.shape)}, the image is ({self.height}, {self.width})",
-                                 record=record)
-            tight = tight_mask(full)
-            if tight is None:
-                mask, origin = box_mask(box)
-            else:
-                mask, origin, _ = tight
+            mask, origin, _ = tight
         return SceneObject(kind, box, mask, origin, None if obj.track_id is None else f"object:{obj.track_id}")
 
-    def frame(self, frame: int, pedestrians: Sequence[Pedestrian], objects: Sequence[FrameObject] = (),
-              context: Mapping[str, Any] | None = None, image: np.ndarray | None = None) -> FrameFeatures:
-        """The feature rows of one frame; `image` (H, W, 3) uint8 RGB is required (`context` is not read)."""
+    def check(self, frame: int, pedestrians: Sequence[Pedestrian], objects: Sequence[FrameObject] = (),
+              context: Mapping[str, Any] | None = None, image: np.ndarray | None = None) -> CheckedFrame:
+        """One frame's inputs checked (`context` is not read in this mode), or an InputError; changes nothing.
+        `image` (H, W, 3) uint8 RGB is required."""
         if image is None:
             raise InputError("visual mode needs the frame's image", record=f"frame {frame}")
-        image = np.asarray(image)
+        try:
+            image = np.asarray(image)
+        except (TypeError, ValueError):
+            image = np.zeros(0)
         if image.shape != (self.height, self.width, 3) or image.dtype != np.uint8:
             raise InputError(f"image is {image.dtype} {tuple(image.shape)}, expected uint8 "
                              f"({self.height}, {self.width}, 3) RGB", record=f"frame {frame}")
-        boxes = [checked_box(p.box, self.width, self.height, f"frame {frame} pedestrian {p.track_id!r}")
-                 for p in pedestrians]
+        if context is not None and not isinstance(context, Mapping):
+            raise InputError(f"context is a {type(context).__name__}, expected a mapping of names to values",
+                             record=f"frame {frame}")
+        people = check_pedestrians(pedestrians, frame, self.width, self.height)
+        kept = check_objects(objects, frame, self.width, self.height, CLASSES)
+        masks = [self._mask(obj, index, frame) for index, (obj, _, _) in enumerate(kept)]
+        return CheckedFrame(frame, people, kept, {}, image, masks)
+
+    def frame(self, checked: CheckedFrame) -> FrameFeatures:
+        """The feature rows of one checked frame."""
+        frame, image = checked.frame, checked.image
+        pedestrians = [pedestrian for pedestrian, _ in checked.pedestrians]
+        boxes = [box for _, box in checked.pedestrians]
         scene = [SceneObject(PERSON, box, *box_mask(box), track_id=p.track_id) for p, box in zip(pedestrians, boxes)]
-        scene += [self._object(obj, index, frame) for index, obj in enumerate(objects)]
+        scene += [self._object(obj, box, kind, mask) for (obj, box, kind), mask in zip(checked.objects, checked.masks)]
         appearance_size, mask_size = self.appearance.input_size, self.mask.input_size
         canvas = np.array([0, 0, self.width, self.height], dtype=np.float32)
         mask_images = [context_mask_image([(o.mask, o.origin) for o in scene], canvas, mask_size)]
