@@ -24,7 +24,7 @@ import torch
 from stipgraph.errors import InputError
 from stipgraph.graphmodel.training import rundir
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
-from stipgraph.io import atomic_path, write_atomic
+from stipgraph.io import atomic_path, check_not_overwriting, write_atomic
 
 FORMATS = ("torchscript", "onnx")
 EXAMPLE_PEDESTRIANS = 3
@@ -89,10 +89,9 @@ def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Pat
 
 def _refuse_run_files(out: Path, run_dir: Path) -> None:
     """An export must not overwrite a file of the run it reads (`--out RUN/model.pt`): it would destroy the run."""
+    kept = [Path(run_dir) / name for name in rundir.RUN_FILES]
     for target in (out, example_path(out)):
-        if (target.name in rundir.RUN_FILES and target.exists()
-                and target.resolve().parent == Path(run_dir).resolve()):
-            raise InputError("is a file of the run being exported; give --out another path", path=target)
+        check_not_overwriting(target, kept=kept)
 
 
 def export(checkpoint: Path, format: str, out: Path, stride: int = 1) -> dict[str, Any]:

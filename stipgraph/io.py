@@ -1,5 +1,5 @@
 """Bytes, text, JSON or any writer's output -> files that appear whole or not at all; output paths -> one
-InputError before any work when they cannot be written; files -> SHA-256 digests; values -> canonical JSON.
+InputError before any work when they cannot be written or would overwrite an input or a run's own files; files -> SHA-256 digests; values -> canonical JSON.
 The one copy of each that the package uses."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -76,6 +76,36 @@ def check_output_file(path: str | Path) -> Path:
     path = Path(path)
     _refuse_directory(path)
     _check_parent(path)
+    return path
+
+
+def same_file(first: str | Path, second: str | Path) -> bool:
+    """Whether two paths name one file: the same path once links and `..` are resolved, or (both existing)
+    the same inode (a hard link)."""
+    first, second = Path(first), Path(second)
+    if first.resolve() == second.resolve():
+        return True
+    try:
+        return os.path.samefile(first, second)
+    except OSError:
+        return False
+
+
+def check_not_overwriting(path: str | Path, inputs: Iterable[str | Path | None] = (),
+                          kept: Iterable[str | Path] = ()) -> Path:
+    """Refuse, before any work, an output file that would overwrite what the command reads (`inputs`: its
+    input files; None is skipped) or a file that must stay whole (`kept`: a run's own files, config.json,
+    model.pt, last.pt, calibration.json, ...); one InputError naming `path` as given. The one check every
+    command that writes a file makes."""
+    path = Path(path)
+    for source in inputs:
+        if source is not None and same_file(path, source):
+            raise InputError(f"is an input of this command ({source}); writing it would destroy what is read: "
+                             "give another output path", path)
+    for keep in kept:
+        if same_file(path, keep):
+            raise InputError(f"is a file of a run ({keep}); writing it would break that run: give another "
+                             "output path", path)
     return path
 
 

@@ -122,7 +122,7 @@ def test_export_never_overwrites_the_runs_own_files(run_dir, tmp_path):
     shutil.copytree(run_dir, own)
     before = {p.name: p.read_bytes() for p in own.iterdir() if p.is_file()}
     one_line_failure(invoke("export", "--checkpoint", own, "--format", "torchscript", "--out", own / "model.pt"),
-                     "is a file of the run being exported")
+                     "is a file of a run")
     assert {p.name: p.read_bytes() for p in own.iterdir() if p.is_file()} == before
     done = invoke("export", "--checkpoint", own, "--format", "torchscript", "--out", own / "step.pt")
     again = invoke("export", "--checkpoint", own, "--format", "torchscript", "--out", own / "step.pt")

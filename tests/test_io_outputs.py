@@ -1,5 +1,5 @@
 """Output paths checked before any work (a directory for a file, a file in the way of a folder, an unwritable
-folder), and atomic writes whose errors name the path given, never their temporary `.tmp` file."""
+folder, an input or a run's own file of the command), and atomic writes whose errors name the path given, never their temporary `.tmp` file."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 from stipgraph.errors import InputError
 from stipgraph.io import (
     atomic_path,
+    check_not_overwriting,
     check_output_file,
     check_output_folder,
     temporary_path,
@@ -109,3 +110,19 @@ def test_a_library_message_holding_the_temporary_name_names_the_target(tmp_path)
         with atomic_path(target) as temporary:
             raise OSError(f"Unable to synchronously create file (name = '{temporary}')")
     assert str(target) in str(error.value) and ".tmp" not in str(error.value)
+
+
+def test_an_output_that_is_an_input_is_refused_through_links_and_dots(tmp_path):
+    source = tmp_path / "a.json"
+    source.write_text("{}")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "link.json").symlink_to(source)
+    os.link(source, tmp_path / "hard.json")
+    for alias in (source, tmp_path / "sub" / ".." / "a.json", tmp_path / "link.json", tmp_path / "hard.json"):
+        with pytest.raises(InputError, match="is an input of this command"):
+            check_not_overwriting(alias, inputs=[None, source])
+    assert check_not_overwriting(tmp_path / "b.json", inputs=[source, None]) == tmp_path / "b.json"
+    with pytest.raises(InputError, match=r"b.json: is a file of a run"):
+        check_not_overwriting(tmp_path / "b.json", kept=[tmp_path / "b.json"])  # refused before it exists
+    assert source.read_text() == "{}"
+

@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from stipgraph.cache.h5file import create_h5, write_h5_image
 from stipgraph.cache.schema import (
     ARRAY_DIGESTS,
     ATTRIBUTES_DIGEST,
@@ -221,8 +222,8 @@ class VideoPart:
 
 def write_video_part(folder: Path, video: VideoPart, features: Mapping[str, Any], mode: FeatureMode,
                      digest: str) -> Path:
-    """Write one video's arrays, their digests and its index rows to its part file (temp name,
-    fsync, then os.replace); a failed write leaves no temp file behind."""
+    """Write one video's arrays, their digests and its index rows to its part file (built in memory, then
+    written under a temp name, fsynced and renamed); a failed write leaves no temp file behind."""
     video_id = _check_name(video.video_id, "video id")
     context = np.asarray(features["context"], dtype=np.float32)
     if context.shape != (video.n_frames, len(mode.context_fields)):
@@ -233,29 +234,32 @@ def write_video_part(folder: Path, video: VideoPart, features: Mapping[str, Any]
         _check_track_arrays(video_id, track_id, features["tracks"][track_id], mode)
         _check_name(track_id, "track id")
     final = part_path(folder, video_id)
+
+    def fill(part: h5py.File) -> None:
+        part.attrs["config_hash"] = digest
+        part.attrs["clipped_boxes"] = int(video.clipped_boxes)
+        part.attrs["index_json"] = canonical_json(list(video.rows))
+        group = part.create_group(f"videos/{video_id}")
+        for name, value in (("width", video.width), ("height", video.height), ("n_frames", video.n_frames)):
+            group.attrs[name] = int(value)
+        group.attrs["fps"] = float(video.fps)
+        group.attrs["clipped_boxes"] = int(video.clipped_boxes)
+        context_digest = _write_array(group, "context", context, np.float32)
+        tracks = group.create_group("tracks")
+        for track_id in track_ids:
+            arrays = features["tracks"][track_id]
+            node = tracks.create_group(track_id)
+            digests = {name: _write_array(node, name, arrays[name], dtype) for name, dtype in TRACK_ARRAYS.items()}
+            labels = node.create_group("labels")
+            for name in sorted(arrays["labels"]):
+                digests[f"labels/{name}"] = _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
+            node.attrs[ARRAY_DIGESTS] = canonical_json(digests)
+        group.attrs[ARRAY_DIGESTS] = canonical_json({"context": context_digest})
+        group.attrs["complete"] = True
+        group.attrs[VIDEO_DIGEST] = video_digest(group, video_id)
+
     with atomic_path(final) as temporary:
-        with h5py.File(temporary, "w") as part:
-            part.attrs["config_hash"] = digest
-            part.attrs["clipped_boxes"] = int(video.clipped_boxes)
-            part.attrs["index_json"] = canonical_json(list(video.rows))
-            group = part.create_group(f"videos/{video_id}")
-            for name, value in (("width", video.width), ("height", video.height), ("n_frames", video.n_frames)):
-                group.attrs[name] = int(value)
-            group.attrs["fps"] = float(video.fps)
-            group.attrs["clipped_boxes"] = int(video.clipped_boxes)
-            context_digest = _write_array(group, "context", context, np.float32)
-            tracks = group.create_group("tracks")
-            for track_id in track_ids:
-                arrays = features["tracks"][track_id]
-                node = tracks.create_group(track_id)
-                digests = {name: _write_array(node, name, arrays[name], dtype) for name, dtype in TRACK_ARRAYS.items()}
-                labels = node.create_group("labels")
-                for name in sorted(arrays["labels"]):
-                    digests[f"labels/{name}"] = _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
-                node.attrs[ARRAY_DIGESTS] = canonical_json(digests)
-            group.attrs[ARRAY_DIGESTS] = canonical_json({"context": context_digest})
-            group.attrs["complete"] = True
-            group.attrs[VIDEO_DIGEST] = video_digest(group, video_id)
+        write_h5_image(temporary, fill)
     return final
 
 
@@ -344,7 +348,7 @@ def write_cache(
     video_ids = sorted(video_ids)
     rows: list[dict[str, Any]] = []
     try:
-        with h5py.File(h5_tmp, "w") as cache:
+        with create_h5(h5_tmp) as cache:
             values = {name: value for name, value in attributes.items() if name not in DERIVED_ROOT_ATTRIBUTES}
             values.update(videos=canonical_json(video_ids), n_videos=len(video_ids), complete=False)
             for name in sorted(values):

@@ -41,7 +41,7 @@ def predict(checkpoint: Path, out: Path, dataset: str | None, root: Path | None,
     """Render a video with every annotated pedestrian's forecast: box colour = crossing probability at the
     end of the horizon (green 0, red 1), bar = the K-frame forecast; same frame count and size as the
     source, or a blank canvas where the dataset has no video."""
-    check_outputs(files=[out])
+    check_outputs(files=[out], inputs=[annotations, clip], runs=[checkpoint])
     from stipgraph import render
 
     if annotations is not None:
@@ -54,6 +54,7 @@ def predict(checkpoint: Path, out: Path, dataset: str | None, root: Path | None,
         if clip is not None:
             raise InputError("--clip goes with --annotations; a dataset's video comes from its root")
         source = render.dataset_source(dataset, root, video_id)
+        check_outputs(files=[out], inputs=[source.clip])  # the dataset's own video
     settings = {key: value for key, value in options.items() if value is not None}
     result = render.render(source, checkpoint, out, progress=not no_progress, options=settings)
     canvas = "blank canvas" if result["blank"] else "video frames"
@@ -71,7 +72,7 @@ def predict(checkpoint: Path, out: Path, dataset: str | None, root: Path | None,
 def export_command(checkpoint: Path, format_: str, out: Path, stride: int) -> None:
     """Export the online step of a graph or concat run: one frame of P pedestrians and their recurrent
     states in, K future crossing logits and the next states out."""
-    check_outputs(files=[out])
+    check_outputs(files=[out], runs=[checkpoint])
     from stipgraph.export import export
 
     result = export(checkpoint, format_, out, stride=stride)

@@ -12,7 +12,7 @@ from typing import Any, Callable, Iterable
 import click
 
 from stipgraph.errors import InputError
-from stipgraph.io import check_output_file, check_output_folder
+from stipgraph.io import check_not_overwriting, check_output_file, check_output_folder
 
 METRIC_ORDER = (
     "accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece", "ece_calibrated",
@@ -45,15 +45,32 @@ def guarded(command: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def check_outputs(files: Iterable[str | Path | None] = (), folders: Iterable[str | Path | None] = ()) -> None:
+def check_outputs(files: Iterable[str | Path | None] = (), folders: Iterable[str | Path | None] = (),
+                  inputs: Iterable[str | Path | None] = (), runs: Iterable[str | Path | None] = ()) -> None:
     """Refuse, before a command works, output files and folders (None: not given) it could not write, so
-    a long run never ends on an error about its output; one InputError naming the path given."""
+    a long run never ends on an error about its output, and output files that would overwrite one of its
+    `inputs` or a file of one of the run folders it reads (`runs`); one InputError naming the path given."""
+    inputs, kept = list(inputs), [file for run in runs if run is not None for file in run_files(run)]
     for path in files:
         if path is not None:
             check_output_file(path)
+            check_not_overwriting(path, inputs, kept)
     for path in folders:
         if path is not None:
             check_output_folder(path)
+
+
+RUN_FILE_NAMES = ("config.json", "model.pt", "model.skops", "last.pt", "calibration.json", "metrics.csv",
+                  "train.log", "tensorboard", ".replaced")
+"""The files of a run folder (`graphmodel.rundir.RUN_FILES`, which a test keeps equal, and the run a fresh
+run sets aside), named here so that a command checks its outputs without importing torch."""
+
+
+def run_files(run: str | Path) -> list[Path]:
+    """The files of a run folder (given as the folder or a file in it)."""
+    run = Path(run)
+    folder = run.parent if run.is_file() else run
+    return [folder / name for name in RUN_FILE_NAMES]
 
 
 def format_metrics(result: dict[str, Any]) -> str:

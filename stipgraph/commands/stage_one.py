@@ -175,7 +175,10 @@ def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
     """Join the caches of `features --shard i/n` runs into one cache."""
     from stipgraph.cache.merge import merge_caches
 
-    check_outputs(files=[out])  # merge_caches refuses an out that is not X.h5 before it reads a shard
+    from stipgraph.cache.schema import index_path
+
+    inputs = [path for shard in shards for path in (shard, index_path(shard))]
+    check_outputs(files=[out, index_path(out)], inputs=inputs)  # merge_caches refuses an out that is not X.h5
     path = merge_caches(list(shards), out)
     click.echo(f"merged {len(shards)} shards into {path}")
 
