@@ -8,7 +8,8 @@ reads (pedestrian (P, Dp), context (P, Dc), objects (P, N, Do), spatial (P, N, 8
 (P, N) bool, context_spatial (P, 8), object_class (P, N) int64, as the model uses them), `row` (P,)
 int64 (the pedestrian's row: 0 at its first frame), `state` (P, C, G, H) float32 and, with box
 motion, `box_history` (P, L, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
-`next_state` (and `next_box_history`). The number of pedestrians P and of object slots N may be any.
+`next_state` (and `next_box_history`). The number of pedestrians P and of object slots N may be any number
+of at least 1: a frame without pedestrians has nothing to run (onnxruntime aborts on an empty batch).
 """
 
 from __future__ import annotations
@@ -68,8 +69,8 @@ def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: P
 
 
 def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
-    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number of pedestrians and
-    object slots;
+    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number (>= 1) of pedestrians
+    and object slots;
     an InputError names the missing package when onnx or onnxscript is not installed."""
     missing = [name for name in ("onnx", "onnxscript") if importlib.util.find_spec(name) is None]
     if missing:

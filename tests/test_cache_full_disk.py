@@ -35,7 +35,8 @@ def clean_cache(three_videos, tmp_path_factory):
 
 def features(command: list[str], root: Path, out: Path) -> subprocess.CompletedProcess:
     arguments = ["features", "--dataset", "jaad", "--root", str(root), "--out", str(out), "--no-progress"]
-    return subprocess.run(command + arguments, cwd=out.parent, capture_output=True, text=True, timeout=120)
+    return subprocess.run(command + arguments, cwd=out.parent, capture_output=True, text=True, timeout=120,
+                          check=False)
 
 
 def assert_one_line_full_disk(result: subprocess.CompletedProcess) -> None:
@@ -69,7 +70,8 @@ def tmpfs(tmp_path):
     target.mkdir()
     if mount is None or os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root and mount(8)")
-    done = subprocess.run([mount, "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(target)], capture_output=True)
+    done = subprocess.run([mount, "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(target)], capture_output=True,
+                          check=False)
     if done.returncode != 0:
         pytest.skip(f"this machine refuses to mount a tmpfs: {done.stderr.decode().strip()}")
     try:

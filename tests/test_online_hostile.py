@@ -73,7 +73,7 @@ def hostile_calls(predictor, frame, pedestrians, context):
     refused(lambda: predictor.reset(scene={"raod_type": 0}), "'raod_type'")
 
 
-@pytest.mark.parametrize("runtime", ["eager", "onnxruntime"])
+@pytest.mark.parametrize("runtime", ["eager", pytest.param("onnxruntime", marks=pytest.mark.slow)])
 def test_a_stream_with_refused_calls_forecasts_exactly_as_without(graph_run, video, runtime):
     options = {"onnxruntime": runtime == "onnxruntime"}
     plain = stream(OnlinePredictor.load(graph_run, video.width, video.height, **options), video)
@@ -142,10 +142,8 @@ def test_boxes_are_taken_as_the_readers_take_them(graph_run):
     assert set(tiny) == {"a"}  # small but inside: kept, as the readers keep it
 
 
-@pytest.mark.parametrize("runtime", ["eager", "torchscript", "onnxruntime"])
-def test_empty_frames_are_fine_in_every_runtime(graph_run, runtime):
-    predictor = OnlinePredictor.load(graph_run, 1920, 1080, torchscript=runtime == "torchscript",
-                                     onnxruntime=runtime == "onnxruntime")
+def empty_frames_are_fine(predictor):
+    """A frame with no pedestrians, or none left once boxes outside the image are left out: no forecasts."""
     assert predictor.update(0, []) == {}
     assert predictor.update(1, [Pedestrian("gone", (-90.0, 0.0, -10.0, 50.0))]) == {}
     forecast = predictor.update(2, [Pedestrian("a", BOX)])["a"]
@@ -153,12 +151,20 @@ def test_empty_frames_are_fine_in_every_runtime(graph_run, runtime):
     assert predictor.update(3, ()) == {}
 
 
-def test_the_onnxruntime_step_answers_an_empty_batch_without_the_runtime(graph_run):
+@pytest.mark.parametrize("runtime", ["eager", "torchscript"])
+def test_empty_frames_are_fine(graph_run, runtime):
+    empty_frames_are_fine(OnlinePredictor.load(graph_run, 1920, 1080, torchscript=runtime == "torchscript"))
+
+
+@pytest.mark.slow
+def test_onnxruntime_takes_empty_frames_and_its_step_an_empty_batch_without_the_runtime(graph_run):
+    """onnxruntime aborts the process on a batch of no pedestrians: the step answers it itself."""
     predictor = OnlinePredictor.load(graph_run, 1920, 1080, onnxruntime=True)
+    empty_frames_are_fine(predictor)
     step = predictor.step
     inputs = step.example_inputs(0, 2)
     found = predictor._run_step(*inputs.values())
-    assert [tuple(value.shape) for value in found][0] == (0, predictor.run.horizon)
+    assert tuple(found[0].shape) == (0, predictor.run.horizon)
     with torch.inference_mode():
         one = step(*step.example_inputs(1, 2).values())
     assert len(found) == len(one)

@@ -12,7 +12,7 @@ closed in order, whatever happened, before the error goes on.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import h5py
@@ -28,10 +28,8 @@ def create_h5(path: str | Path) -> Iterator[h5py.File]:
         try:
             yield cache
         except BaseException:
-            try:
+            with suppress(OSError, RuntimeError):  # the write that failed is the error to report; the close repeats it
                 cache.close()
-            except Exception:  # the write that failed is the error to report; the close repeats it
-                pass
             raise
         cache.close()
 

@@ -12,7 +12,7 @@ from typing import Any, Callable, Iterable
 import click
 
 from stipgraph.errors import InputError
-from stipgraph.io import check_not_overwriting, check_output_file, check_output_folder
+from stipgraph.io import check_not_overwriting, check_output_file, check_output_folder, same_file
 
 METRIC_ORDER = (
     "accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece", "ece_calibrated",
@@ -48,9 +48,11 @@ def guarded(command: Callable[..., Any]) -> Callable[..., Any]:
 def check_outputs(files: Iterable[str | Path | None] = (), folders: Iterable[str | Path | None] = (),
                   inputs: Iterable[str | Path | None] = (), runs: Iterable[str | Path | None] = ()) -> None:
     """Refuse, before a command works, output files and folders (None: not given) it could not write, so
-    a long run never ends on an error about its output, and output files that would overwrite one of its
-    `inputs` or a file of one of the run folders it reads (`runs`); one InputError naming the path given."""
-    inputs, kept = list(inputs), [file for run in runs if run is not None for file in run_files(run)]
+    a long run never ends on an error about its output, output files that would overwrite one of its
+    `inputs` or a file of one of the run folders it reads (`runs`), and an output folder that is one of
+    those runs or would hold one of its inputs as a run file; one InputError naming the path given."""
+    inputs, runs = [path for path in inputs if path is not None], [run for run in runs if run is not None]
+    kept = [file for run in runs for file in run_files(run)]
     for path in files:
         if path is not None:
             check_output_file(path)
@@ -58,19 +60,28 @@ def check_outputs(files: Iterable[str | Path | None] = (), folders: Iterable[str
     for path in folders:
         if path is not None:
             check_output_folder(path)
+            for run in runs:
+                if same_file(path, run_folder(run)):
+                    raise InputError(f"is the run this command reads ({run}); give another output folder", path)
+            for file in run_files(path):
+                check_not_overwriting(file, inputs)
 
 
 RUN_FILE_NAMES = ("config.json", "model.pt", "model.skops", "last.pt", "calibration.json", "metrics.csv",
                   "train.log", "tensorboard", ".replaced")
-"""The files of a run folder (`graphmodel.rundir.RUN_FILES`, which a test keeps equal, and the run a fresh
+"""The files of a run folder (`graphmodel.training.rundir.RUN_FILES`, which a test keeps equal, and the run a fresh
 run sets aside), named here so that a command checks its outputs without importing torch."""
+
+
+def run_folder(run: str | Path) -> Path:
+    """The folder of a run given as the folder or a file in it."""
+    run = Path(run)
+    return run.parent if run.is_file() else run
 
 
 def run_files(run: str | Path) -> list[Path]:
     """The files of a run folder (given as the folder or a file in it)."""
-    run = Path(run)
-    folder = run.parent if run.is_file() else run
-    return [folder / name for name in RUN_FILE_NAMES]
+    return [run_folder(run) / name for name in RUN_FILE_NAMES]
 
 
 def format_metrics(result: dict[str, Any]) -> str:

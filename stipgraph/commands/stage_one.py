@@ -174,7 +174,6 @@ def check_cache_command(cache: Path) -> None:
 def merge_cache_command(out: Path, shards: tuple[Path, ...]) -> None:
     """Join the caches of `features --shard i/n` runs into one cache."""
     from stipgraph.cache.merge import merge_caches
-
     from stipgraph.cache.schema import index_path
 
     inputs = [path for shard in shards for path in (shard, index_path(shard))]

@@ -24,6 +24,7 @@ from stipgraph.graphmodel.settings.config import (
 from stipgraph.graphmodel.settings.model import ModelConfig
 from stipgraph.graphmodel.settings.recipes import DEFAULT_RECIPE, RECIPES
 from stipgraph.graphmodel.settings.registry import help_text
+from stipgraph.io import same_file
 from stipgraph.protocols import PROTOCOLS, SUBSETS
 
 
@@ -142,6 +143,13 @@ def _without_defaults_set(options: dict[str, Any], overrides: tuple[str, ...]) -
             if name not in named or context.get_parameter_source(name) != click.core.ParameterSource.DEFAULT}
 
 
+def _cache_files(cache: Path | None) -> list[Path]:
+    """A cache and its index: inputs no output may overwrite."""
+    from stipgraph.cache.schema import index_path
+
+    return [] if cache is None else [Path(cache), index_path(Path(cache))]
+
+
 def _refuse_horizon_of_benchmark(options: dict[str, Any]) -> None:
     """`--horizon` given with `--protocol benchmark`, which predicts one label per window: refused, not ignored."""
     context = click.get_current_context()
@@ -163,10 +171,11 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
     -m stipgraph train ...` N processes train one model with DDP (gloo on the CPU, NCCL on GPUs);
     `--batch-size` stays the windows per step over all of them; rank 0 writes the run folder.
     """
-    check_outputs(folders=[options["out"]])
+    check_outputs(folders=[options["out"]], inputs=_cache_files(options["cache"]) + [from_cv],
+                  runs=[options.get("init")])
+    from stipgraph.graphmodel.settings.options import train_config, train_config_from_cv
     from stipgraph.graphmodel.training import distributed
     from stipgraph.graphmodel.training import train as training
-    from stipgraph.graphmodel.settings.options import train_config, train_config_from_cv
 
     if options.get("train_splits"):
         options["train_splits"] = tuple(options["train_splits"].split(","))
@@ -210,7 +219,8 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
     fold. Prints and writes the pooled out-of-fold metrics with video-bootstrap 95% intervals,
     the onset and already-crossing windows apart. Run again to resume after an interruption.
     """
-    check_outputs(files=[json_out], folders=[out or Path(json_out).with_suffix(".folds")])
+    check_outputs(files=[json_out], folders=[out or Path(json_out).with_suffix(".folds")],
+                  inputs=_cache_files(options["cache"]), runs=[options.get("init")])
     from stipgraph.graphmodel.experiments.cv import run_cv
     from stipgraph.graphmodel.settings.options import train_config
 
@@ -241,7 +251,7 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
     its own, narrower than the two models' intervals side by side; where it holds zero, neither
     model is shown ahead.
     """
-    check_outputs(files=[json_out])
+    check_outputs(files=[json_out], inputs=[first, second])
     from stipgraph.graphmodel.experiments import compare as comparison
     from stipgraph.io import write_json_atomic
 
@@ -273,7 +283,11 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""
-    check_outputs(files=[options.get("json_out"), options.get("reliability_out")])
+    check_outputs(files=[options.get("json_out"), options.get("reliability_out")],
+                  inputs=_cache_files(options["cache"]), runs=[options["checkpoint"]])
+    if options.get("json_out") and options.get("reliability_out") and same_file(options["json_out"],
+                                                                                  options["reliability_out"]):
+        raise InputError("--json and --reliability name one file; give each its own", options["json_out"])
     from stipgraph.graphmodel.evaluation import evaluate as evaluation
     from stipgraph.graphmodel.settings.config import EvalConfig
 
@@ -299,7 +313,7 @@ def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: in
     The members must be trained with the same protocol, subset, observed frames and stride on
     this cache; each weighs the same, so nothing is tuned on the split scored.
     """
-    check_outputs(files=[json_out])
+    check_outputs(files=[json_out], inputs=_cache_files(cache), runs=checkpoints)
     from stipgraph.graphmodel.evaluation.ensemble import run_ensemble
 
     result = run_ensemble(cache, list(checkpoints), split=split, horizon=horizon, json_out=json_out)

@@ -18,7 +18,6 @@ from stipgraph.errors import InputError
 from stipgraph.export import write_onnx
 from stipgraph.graphmodel.models.online import OnlineGraphStep
 
-
 ONNX_TYPES = {"tensor(float)": torch.float32, "tensor(double)": torch.float64, "tensor(bool)": torch.bool,
               "tensor(int64)": torch.int64}
 """ONNX tensor types of the step's outputs -> torch dtypes."""

@@ -11,8 +11,8 @@ zero is no difference shown.
 from __future__ import annotations
 
 import json
+import math
 import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,7 @@ import numpy as np
 
 from stipgraph.errors import InputError, reason
 from stipgraph.graphmodel.scoring.bootstrap import DRAWS, combine, differences, metric_replicates, summarise
-from stipgraph.graphmodel.experiments.cv import POOLED_FILE
+from stipgraph.graphmodel.experiments.cv import NPZ_ERRORS, POOLED_FILE
 
 
 @dataclass
@@ -39,8 +39,6 @@ class Pooled:
 
 POOLED_ARRAYS = ("window_video", "window_track", "window_start", "labels", "prob", "videos", "onset")
 """The arrays of a pooled.npz that a comparison reads."""
-NPZ_ERRORS = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error)
-"""What numpy raises on a damaged .npz: a cut or foreign archive, a member cut short, an array missing."""
 
 
 def read_pooled(path: Path) -> dict[str, np.ndarray]:
@@ -57,6 +55,56 @@ def read_pooled(path: Path) -> dict[str, np.ndarray]:
                          path=path) from None
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_cv_result(result: Any, path: Path) -> None:
+    """A `stipgraph cv` JSON as compare reads it, else one InputError naming the value: a pooled `value` of
+    metrics (finite numbers or null, `onset` and `crossing` blocks of the same), a positive whole number
+    of `windows`, the `pooled_file` a path."""
+    if not isinstance(result, dict) or "value" not in result:
+        raise InputError("not a `stipgraph cv` JSON (no pooled value)", path=path)
+    value = result["value"]
+    if not isinstance(value, dict):
+        raise InputError(f"its value is {type(value).__name__}, not the metrics `stipgraph cv` writes", path=path)
+    for block in ("onset", "crossing"):
+        if block in value and not isinstance(value[block], (dict, type(None))):
+            raise InputError(f"its value.{block} is {type(value[block]).__name__}, not a block of metrics", path=path)
+    for key in METRICS:
+        metric = lookup(value, key)
+        if metric is not None and not _is_number(metric):
+            raise InputError(f"its value.{key} is {metric!r:.40}, not a finite number", path=path)
+    windows = result.get("windows")
+    if not isinstance(windows, int) or isinstance(windows, bool) or windows < 1:
+        raise InputError(f"its windows is {windows!r:.40}, not a positive whole number", path=path)
+    if not isinstance(result.get("pooled_file", ""), (str, type(None))):
+        raise InputError(f"its pooled_file is {result['pooled_file']!r:.40}, not a path", path=path)
+
+
+def check_pooled(data: dict[str, np.ndarray], path: Path) -> None:
+    """The arrays of a pooled.npz as compare reads them, else one InputError: W window keys (whole-number
+    starts), labels (W,) or (W, K) of -1, 0 and 1, probabilities (R, W[, K]) finite in [0, 1] of R >= 1
+    repeats, videos (W,) and onset flags (W,)."""
+    count = len(data["window_video"]) if data["window_video"].ndim == 1 else -1
+    labels, prob = data["labels"], data["prob"]
+    problems = [
+        (count < 1, "window_video is not a list of windows"),
+        (any(data[name].shape != (count,) for name in ("window_track", "window_start", "videos", "onset")),
+         "the window, video and onset arrays differ in length"),
+        (data["window_start"].dtype.kind not in "iu", "window_start is not whole numbers"),
+        (labels.ndim not in (1, 2) or len(labels) != count or labels.dtype.kind not in "biuf"
+         or not np.isin(labels, (-1, 0, 1)).all(), "labels are not -1, 0 or 1 per window"),
+        (prob.ndim != labels.ndim + 1 or prob.shape[1:] != labels.shape or len(prob) < 1
+         or prob.dtype.kind != "f" or not (np.isfinite(prob).all() and (prob >= 0).all() and (prob <= 1).all()),
+         "prob is not finite probabilities in [0, 1], one array per repeat of the labels' shape"),
+    ]
+    for failed, problem in problems:
+        if failed:
+            raise InputError(f"damaged or not a {POOLED_FILE} of `stipgraph cv`: {problem}; run the cross-validation's "
+                             "command again to rewrite it", path=path)
+
+
 def load_pooled(json_path: Path) -> Pooled:
     """A `stipgraph cv` JSON and the pooled.npz its folds folder holds (for a cross-validation run before cv
     wrote one, rerunning its command only rescores the finished folds and writes it)."""
@@ -65,8 +113,7 @@ def load_pooled(json_path: Path) -> Pooled:
         result = json.loads(json_path.read_text())
     except (OSError, json.JSONDecodeError) as error:
         raise InputError(f"cannot read the cross-validation: {error}", path=json_path) from None
-    if not isinstance(result, dict) or "value" not in result:
-        raise InputError("not a `stipgraph cv` JSON (no pooled value)", path=json_path)
+    check_cv_result(result, json_path)
     candidates = [json_path.with_suffix(".folds") / POOLED_FILE]  # beside the JSON first: it moves with it
     if result.get("pooled_file"):
         candidates.append(Path(result["pooled_file"]))  # where `--out` put the folds
@@ -75,6 +122,7 @@ def load_pooled(json_path: Path) -> Pooled:
         raise InputError(f"no {POOLED_FILE} beside this cross-validation; run its `stipgraph cv` command again "
                          "(finished folds are only rescored) to write it", path=json_path)
     data = read_pooled(path)
+    check_pooled(data, path)
     keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
                     data["window_start"].astype(int).tolist()))
     if len(keys) != result.get("windows"):

@@ -21,6 +21,8 @@ import re
 import shutil
 import sys
 import time
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +31,7 @@ from sklearn.model_selection import StratifiedGroupKFold
 from tqdm import tqdm
 
 from stipgraph.cache.reader import open_cache
-from stipgraph.errors import InputError
+from stipgraph.errors import InputError, reason
 from stipgraph.graphmodel.training import distributed, rundir, train
 from stipgraph.graphmodel.scoring.bootstrap import combine, metric_replicates, summarise
 from stipgraph.graphmodel.scoring.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
@@ -106,17 +108,34 @@ def _save_oof(path: Path, held_out: list[str], keys: list[tuple[str, str, int]],
     write_atomic(path, lambda handle: np.savez(handle, **arrays))
 
 
+NPZ_ERRORS = (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile, zlib.error)
+"""What numpy raises on a damaged .npz: a cut or foreign archive, a member cut short, an array missing."""
+
+
 def _load_oof(path: Path, held_out: list[str]) -> dict[str, Any] | None:
-    """A finished fold's predictions, or None when it is not finished (or belongs to other folds)."""
+    """A finished fold's predictions, or None when it is not finished, belongs to other folds or is damaged
+    (cut short, foreign, arrays missing or of other lengths: the fold is then redone, its file rewritten)."""
     if not path.is_file():
         return None
-    with np.load(path) as data:
-        if data["videos"].tolist() != held_out:
-            return None
-        keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
-                        data["window_start"].astype(int).tolist()))
-        outputs = {name.removeprefix("output_"): data[name] for name in data.files if name.startswith("output_")}
-        return {"keys": keys, "outputs": outputs, "epochs_run": int(data["epochs_run"])}
+    try:
+        if not zipfile.is_zipfile(path):
+            raise ValueError("not an .npz archive")
+        with np.load(path) as data:
+            if data["videos"].tolist() != held_out:
+                return None
+            keys = list(zip(data["window_video"].tolist(), data["window_track"].tolist(),
+                            data["window_start"].astype(int).tolist()))
+            outputs = {name.removeprefix("output_"): np.asarray(data[name]) for name in data.files
+                       if name.startswith("output_")}
+            epochs_run = int(data["epochs_run"])
+        lengths = {len(keys)} | {len(values) for values in outputs.values()}
+        if not outputs or len(lengths) != 1 or any(not np.isfinite(values).all() for values in outputs.values()
+                                                  if values.dtype.kind == "f"):
+            raise ValueError("its arrays disagree in length or hold non-finite values")
+    except NPZ_ERRORS as error:
+        tqdm.write(f"{path}: damaged ({reason(error)}); redoing its fold", file=sys.stderr)
+        return None
+    return {"keys": keys, "outputs": outputs, "epochs_run": epochs_run}
 
 
 def _json_ready(value: Any) -> Any:

@@ -136,9 +136,19 @@ def read_calibration(path: Path) -> dict[str, Any] | None:
         record = json.loads(path.read_text())
     except (OSError, ValueError) as error:
         raise InputError(f"not a readable calibration record ({error})", path=path) from None
-    temperature = record.get("temperature") if isinstance(record, dict) else None
-    if not isinstance(temperature, (int, float)) or not temperature > 0 or not math.isfinite(temperature):
-        raise InputError("calibration record lacks a positive finite temperature", path=path)
+    return check_calibration(record, path)
+
+
+def check_calibration(record: Any, path: Path | str, what: str = "calibration record") -> dict[str, Any]:
+    """A calibration record (calibration.json, or a cross-validation's `calibration`) holding a positive finite
+    temperature, else one InputError naming `path`: what `eval` and the online predictor will read."""
+    if not isinstance(record, dict):
+        raise InputError(f"{what} is {type(record).__name__} {record!r:.60}, not a record with a temperature",
+                         path=path)
+    temperature = record.get("temperature")
+    if (not isinstance(temperature, (int, float)) or isinstance(temperature, bool) or not math.isfinite(temperature)
+            or not temperature > 0):
+        raise InputError(f"{what} lacks a positive finite temperature (it is {temperature!r})", path=path)
     return record
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from stipgraph.errors import InputError
+from stipgraph.graphmodel.scoring.calibrate import check_calibration
 from stipgraph.graphmodel.settings import registry
 from stipgraph.graphmodel.settings.config import OPTION, TrainConfig, fields_with
 from stipgraph.graphmodel.settings.model import settable_fields
@@ -149,6 +150,12 @@ def read_cv(path: Path) -> dict[str, Any]:
         raise InputError(f"not a readable cross-validation result ({error})", path) from None
     if not isinstance(result, dict) or not {"train", "model", "calibration", "cache"} <= set(result):
         raise InputError("not a cross-validation result of `stipgraph cv` (no train, calibration or cache)", path)
+    for key in ("train", "cache"):
+        if not isinstance(result[key], dict):
+            raise InputError(f"its {key} is {type(result[key]).__name__}, not the record `stipgraph cv` writes", path)
+    if not isinstance(result["model"], str) or result["model"] not in registry.names():
+        raise InputError(f"its model {result['model']!r:.60} is none of {', '.join(registry.names())}", path)
+    check_calibration(result["calibration"], path, "its calibration")
     return result
 
 

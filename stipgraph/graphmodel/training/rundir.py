@@ -199,12 +199,13 @@ def initialise_from(model: torch.nn.Module, checkpoint_path: str | Path) -> list
     `checkpoint_path` is a run directory (its model.pt) or a model.pt; the paper's recipe is a
     concat run initialising a graph model (embeddings, GRUs, heads and feature statistics
     carry over; the edge functions and graph weights stay freshly initialised). Returns the
-    names loaded, sorted; raises ValueError when nothing matches.
+    names loaded, sorted; raises ValueError when nothing matches (and, through `load_weights`, one
+    InputError for a pickle of Python objects, a TorchScript archive or a file that is not a torch file).
     """
     path = Path(checkpoint_path)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_weights(path)
     source = state.get("state_dict", state) if isinstance(state, dict) else None
     if not isinstance(source, dict):
         raise ValueError(f"{path} holds no state_dict")
