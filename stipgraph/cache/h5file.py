@@ -14,24 +14,65 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import Any
 
 import h5py
+
+
+class RecordingFile:
+    """A file object for h5py's `fileobj` driver that remembers the first OSError of its writes: what h5py
+    raises once a write failed is not always that error (a close after it can fail on another of its calls)."""
+
+    def __init__(self, handle: Any):
+        self.handle = handle
+        self.error: OSError | None = None
+
+    def _record(self, call: Callable[..., Any], *args: Any) -> Any:
+        try:
+            return call(*args)
+        except OSError as error:
+            self.error = self.error or error
+            raise
+
+    def write(self, data: Any) -> int:
+        return self._record(self.handle.write, data)
+
+    def truncate(self, size: int | None = None) -> int:
+        return self._record(self.handle.truncate, size)
+
+    def flush(self) -> None:
+        return self._record(self.handle.flush)
+
+    def __getattr__(self, name: str) -> Any:  # read, readinto, seek, tell: the file's own
+        return getattr(self.handle, name)
 
 
 @contextmanager
 def create_h5(path: str | Path) -> Iterator[h5py.File]:
     """Yield a new HDF5 file at `path` (an existing file there is replaced), closed on exit: its open objects
-    first, then the file, then the file object. An error in the block goes on as it was (a failed close
-    after it cannot replace it); a failed write or close after a clean block is an OSError."""
-    with open(path, "w+b") as handle:
+    first, then the file, then the file object. A failed write is the OSError of that write, whatever h5py
+    raised after it (a failed close cannot replace it); any other error in the block goes on as it was."""
+    with open(path, "w+b") as raw:
+        handle = RecordingFile(raw)
         cache = h5py.File(handle, "w")
         try:
             yield cache
+        except Exception as error:
+            with suppress(Exception):  # the close repeats the failed write, or fails on its own after it
+                cache.close()
+            if handle.error is not None and handle.error is not error:
+                raise handle.error from None
+            raise
         except BaseException:
-            with suppress(OSError, RuntimeError):  # the write that failed is the error to report; the close repeats it
+            with suppress(Exception):
                 cache.close()
             raise
-        cache.close()
+        try:
+            cache.close()
+        except Exception:
+            if handle.error is not None:
+                raise handle.error from None
+            raise
 
 
 def write_h5_image(path: str | Path, fill: Callable[[h5py.File], None]) -> None:
