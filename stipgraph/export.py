@@ -8,7 +8,8 @@ reads (pedestrian (P, Dp), context (P, Dc), objects (P, N, Do), spatial (P, N, 8
 (P, N) bool, context_spatial (P, 8), object_class (P, N) int64, as the model uses them), `row` (P,)
 int64 (the pedestrian's row: 0 at its first frame), `state` (P, C, G, H) float32 and, with box
 motion, `box_history` (P, L, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
-`next_state` (and `next_box_history`). The number of pedestrians P and of object slots N may be any.
+`next_state` (and `next_box_history`). The number of pedestrians P and of object slots N may be any number
+of at least 1: a frame without pedestrians has nothing to run (onnxruntime aborts on an empty batch).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import torch
 from stipgraph.errors import InputError
 from stipgraph.graphmodel.training import rundir
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
-from stipgraph.io import atomic_path, write_atomic
+from stipgraph.io import atomic_path, check_not_overwriting, write_atomic
 
 FORMATS = ("torchscript", "onnx")
 EXAMPLE_PEDESTRIANS = 3
@@ -68,8 +69,8 @@ def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: P
 
 
 def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
-    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number of pedestrians and
-    object slots;
+    """`step` exported with the dynamo exporter to ONNX at `out` (atomically), any number (>= 1) of pedestrians
+    and object slots;
     an InputError names the missing package when onnx or onnxscript is not installed."""
     missing = [name for name in ("onnx", "onnxscript") if importlib.util.find_spec(name) is None]
     if missing:
@@ -89,10 +90,9 @@ def write_onnx(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Pat
 
 def _refuse_run_files(out: Path, run_dir: Path) -> None:
     """An export must not overwrite a file of the run it reads (`--out RUN/model.pt`): it would destroy the run."""
+    kept = [Path(run_dir) / name for name in rundir.RUN_FILES]
     for target in (out, example_path(out)):
-        if (target.name in rundir.RUN_FILES and target.exists()
-                and target.resolve().parent == Path(run_dir).resolve()):
-            raise InputError("is a file of the run being exported; give --out another path", path=target)
+        check_not_overwriting(target, kept=kept)
 
 
 def export(checkpoint: Path, format: str, out: Path, stride: int = 1) -> dict[str, Any]:
