@@ -332,8 +332,8 @@ def test_unparseable_main_file(root: Path, mangle: Any, needle: str) -> None:
 @pytest.mark.parametrize(
     "old, new, needle",
     [
-        ('xtl="10"', 'xtl="nan"', "not a finite coordinate"),
-        ('ybr="30"', 'ybr="inf"', "not a finite coordinate"),
+        ('xtl="10"', 'xtl="nan"', "not a finite number"),
+        ('ybr="30"', 'ybr="inf"', "not a finite number"),
         ('xbr="20"', 'xbr="twenty"', "not a number"),
         ('xtl="10"', 'xtl="25"', "negative size"),
         (' frame="1"', ' frame="1.5"', "not an integer"),

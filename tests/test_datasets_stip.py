@@ -246,8 +246,8 @@ def _corrupt(root: Path, source: str, edit) -> None:
 
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d["frames"]["8"][0]["box"].update(x1="abc"), "x1 is 'abc', not a number"),
-    (lambda d: d["frames"]["8"][0]["box"].update(x2=float("nan")), "not a finite coordinate"),
-    (lambda d: d["frames"]["8"][0]["box"].update(y2=1e12), "not a finite coordinate"),
+    (lambda d: d["frames"]["8"][0]["box"].update(x2=float("nan")), "not a finite number"),
+    (lambda d: d["frames"]["8"][0]["box"].update(y2=1e12), "not a finite number"),
     (lambda d: d["frames"]["8"][0]["box"].update(x2=1.0), "negative size"),
     (lambda d: d["frames"]["8"][0].pop("matchIds"), "matchIds is None"),
     (lambda d: d["frames"]["8"][0].update(crossed="yes"), "crossed is 'yes'"),

@@ -71,7 +71,7 @@ def test_one_epoch_writes_checkpoint_config_and_metrics(run):
     assert rows[0]["train_windows"] == "6" and rows[0]["val_windows"] == "6"
     assert 0.0 <= float(rows[0]["val_accuracy_mean"]) <= 1.0
     assert np.isfinite(float(rows[0]["train_loss"])) and np.isfinite(float(rows[0]["val_loss"]))
-    assert not list(out.glob(".*.tmp"))
+    assert not list(out.glob("*.tmp"))
 
 
 def test_checkpoint_loads_as_both_encoders_with_trained_weights(run):
@@ -124,3 +124,25 @@ def test_bad_options_and_missing_inputs_are_input_errors(synth_root, tmp_path):
     broken = generate("jaad", tmp_path / "novideo", videos=2, frames=32, width=96, height=64, write_videos=False)
     with pytest.raises(InputError, match="video file not found"):
         run_pretrain(config(broken, tmp_path / "e"))
+
+
+def test_a_checkpoint_write_that_fails_keeps_the_earlier_checkpoint_and_no_temporary_file(run, synth_root,
+                                                                                          tmp_path, monkeypatch):
+    """The checkpoint goes through stipgraph.io: a disk that fills up half-way through torch.save leaves
+    the earlier checkpoint as it was, no temporary file, and one line naming the checkpoint."""
+    path, _, _ = run
+    out = tmp_path / "run"
+    out.mkdir()
+    earlier = out / CHECKPOINT_FILE
+    earlier.write_bytes(path.read_bytes())
+
+    def disk_full(obj, handle) -> None:
+        handle.write(b"half a checkpoint")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", disk_full)
+    with pytest.raises(InputError, match="cannot write the checkpoint") as error:
+        run_pretrain(config(synth_root, out, max_windows=2))
+    assert str(error.value).startswith(f"{earlier}: ") and "\n" not in str(error.value)
+    assert earlier.read_bytes() == path.read_bytes()
+    assert sorted(p.name for p in out.iterdir()) == sorted([CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE])

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-import math
 import xml.etree.ElementTree as ET
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from stipgraph.datasets.manifest import load_manifest
+from stipgraph.datasets.parsing import check_dataset_root, clip_box, encode, read_text
+from stipgraph.datasets.parsing import integer as _int
+from stipgraph.datasets.parsing import label as _label
+from stipgraph.datasets.parsing import number as _float
+from stipgraph.datasets.parsing import parse_xml as _parse
+from stipgraph.datasets.parsing import show as _show
 from stipgraph.datasets.records import BEHAVIOUR_NAMES, Track, Video
 from stipgraph.errors import InputError
 
@@ -32,19 +38,13 @@ INTEGER_RANGES = {
 FRAME_ATTRIBUTES = ("crossing_point", "decision_point")
 
 
-def _manifest() -> dict:
-    return load_manifest(NAME)
+_manifest = partial(load_manifest, NAME)
+"""The JAAD manifest (layout, vocabularies, fps)."""
 
 
-def _show(value: object, limit: int = 60) -> str:
-    """repr of a value for a one-line message, cut to about `limit` characters."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _label(text: str) -> str:
-    """An identifier from the file as it goes into a record name: verbatim when short and printable."""
-    return text if text.isprintable() and len(text) <= 60 else _show(text)
+def _encode(vocabulary: str, value: str | None, path: Path, record: str) -> int:
+    """The code of a word of a JAAD vocabulary (`parsing.encode` over the JAAD manifest)."""
+    return encode(_manifest(), vocabulary, value, path, record)
 
 
 def annotation_path(root: Path, kind: str, video_id: str) -> Path:
@@ -65,12 +65,7 @@ def video_path(root: Path, video_id: str, camera: str | None = None) -> Path:
 
 def check_root(root: Path) -> Path:
     """Refuse a root that does not exist or has no `annotations/` folder."""
-    root = Path(root)
-    if not root.is_dir():
-        raise InputError("dataset root does not exist", root)
-    if not (root / "annotations").is_dir():
-        raise InputError("not a JAAD root: no annotations/ folder", root)
-    return root
+    return check_dataset_root(root, "JAAD", "annotations")
 
 
 def list_videos(root: Path) -> list[str]:
@@ -98,10 +93,7 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
         path = folder / f"{split}.txt"
         if not path.exists():
             continue
-        try:
-            text = path.read_text(encoding="utf-8-sig", errors="replace")
-        except OSError as error:
-            raise InputError(f"unreadable ({error})", path) from None
+        text = read_text(path)
         for line_number, line in enumerate(text.splitlines(), 1):
             video_id = line.strip()
             if not video_id:
@@ -121,55 +113,6 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
                 )
             splits[video_id] = split
     return splits
-
-
-def _parse(path: Path, root_tag: str) -> ET.Element:
-    if not path.exists():
-        raise InputError("annotation file is missing", path)
-    if not path.is_file():
-        raise InputError("annotation path is not a regular file", path)
-    try:
-        element = ET.parse(path).getroot()
-    except ET.ParseError as error:
-        raise InputError(f"malformed XML ({error})", path) from None
-    except (OSError, LookupError, ValueError) as error:
-        raise InputError(f"unreadable ({error})", path) from None
-    if element.tag != root_tag:
-        raise InputError(f"root element is <{_label(element.tag)}>, expected <{root_tag}>", path)
-    return element
-
-
-def _encode(vocabulary: str, value: str | None, path: Path, record: str) -> int:
-    manifest = _manifest()
-    value = (value or "").strip()
-    value = manifest["vocabulary_aliases"].get(vocabulary, {}).get(value, value)
-    ignored = manifest["ignored_values"].get(vocabulary, {})
-    if value in ignored:
-        return int(ignored[value])
-    words = manifest["vocabularies"][vocabulary]
-    if value not in words:
-        raise InputError(f"{vocabulary} value {_show(value)} is not one of {words}", path, record)
-    return words.index(value)
-
-
-def _int(value: str | None, path: Path, record: str, name: str) -> int:
-    try:
-        number = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise InputError(f"{name} is {_show(value)}, not a number", path, record) from None
-    if not math.isfinite(number) or number != int(number) or abs(number) > 2**31:
-        raise InputError(f"{name} is {_show(value)}, not an integer", path, record)
-    return int(number)
-
-
-def _float(value: str | None, path: Path, record: str, name: str) -> float:
-    try:
-        number = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise InputError(f"{name} is {_show(value)}, not a number", path, record) from None
-    if not math.isfinite(number) or abs(number) > 1e7:
-        raise InputError(f"{name} is {_show(value)}, not a finite coordinate", path, record)
-    return number
 
 
 def _task(annotations: ET.Element, path: Path) -> tuple[int, int, int, dict[str, int]]:
@@ -229,18 +172,16 @@ def _read_track(
             raise InputError(f"id changes from {_show(track_id)} to {_show(box_id)} inside one track", path, record)
         if x2 < x1 or y2 < y1:
             raise InputError(f"box ({x1}, {y1}, {x2}, {y2}) has negative size", path, record)
-        cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
-        cx2, cy2 = min(max(x2, 0.0), width), min(max(y2, 0.0), height)
-        if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
-            clipped += 1
-            if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
-                continue  # entirely outside the image: nothing left to describe
+        kept, was_clipped = clip_box((x1, y1, x2, y2), width, height)
+        clipped += int(was_clipped)
+        if kept is None:
+            continue  # entirely outside the image: nothing left to describe
         if "occlusion" in attributes:
             occ = _encode("occlusion", attributes["occlusion"], path, record)
         else:
             occ = 1 if box.get("occluded", "0") == "1" else 0
         frames.append(frame)
-        boxes.append((cx1, cy1, cx2, cy2))
+        boxes.append(kept)
         occlusion.append(occ)
         for name in behaviour:
             behaviour[name].append(_encode(name, attributes.get(name), path, record))

@@ -9,21 +9,31 @@ derived from the objects, the 14 OBD signals and a derived `vehicle_action`.
 
 from __future__ import annotations
 
-import math
 import re
 import xml.etree.ElementTree as ET
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from stipgraph.datasets.manifest import load_manifest
+from stipgraph.datasets.parsing import (
+    MAX_MAGNITUDE,
+    check_dataset_root,
+    clip_box,
+    encode,
+    integer,
+    label,
+    number,
+    parse_xml,
+    show,
+)
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 
 NAME = "pie"
 ROOT_LAYOUT = "annotations/setNN/video_NNNN_annt.xml (and annotations_attributes/, annotations_vehicle/)"
 """What a PIE root holds, for the message about a folder that is not one."""
-MAX_COORDINATE = 1e7
 MAX_FRAMES = 1_000_000  # about 9 hours at 30 fps; per-frame context arrays are this long
 MAX_IMAGE_SIDE = 100_000
 _VIDEO_ID = re.compile(r"(set\d+)_(video_\d+)")
@@ -33,32 +43,20 @@ OBD_RANGES = {"OBD_speed": (0.0, 400.0), "latitude": (-90.0, 90.0), "longitude":
 """Bounds of OBD attributes with a physical range (km/h, degrees); the others need only be finite."""
 
 
-def _manifest() -> dict:
-    return load_manifest(NAME)
+_manifest = partial(load_manifest, NAME)
+"""The PIE manifest (layout, vocabularies, fps, OBD fields)."""
 
 
-def _show(value: object, limit: int = 60) -> str:
-    """repr of a value for a one-line message, cut to about `limit` characters."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _label(text: str) -> str:
-    """An identifier from a file as it goes into a record name: verbatim when short and printable."""
-    return text if text.isprintable() and len(text) <= 60 else _show(text)
-
-
-def _one_line(error: BaseException, limit: int = 200) -> str:
-    """An exception's text on one line, cut to about `limit` characters."""
-    text = " ".join(f"{type(error).__name__}: {error}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+def _encode(vocabulary: str, value: str | None, path: Path, record: str) -> int:
+    """The code of a word of a PIE vocabulary (`parsing.encode` over the PIE manifest)."""
+    return encode(_manifest(), vocabulary, value, path, record)
 
 
 def split_video_id(video_id: str) -> tuple[str, str]:
     """`set01_video_0001` -> (`set01`, `video_0001`)."""
     match = _VIDEO_ID.fullmatch(video_id)
     if not match:
-        raise InputError(f"video id {_show(video_id)} is not of the form setNN_video_NNNN")
+        raise InputError(f"video id {show(video_id)} is not of the form setNN_video_NNNN")
     return match.group(1), match.group(2)
 
 
@@ -81,12 +79,7 @@ def video_path(root: Path, video_id: str, camera: str | None = None) -> Path:
 
 def check_root(root: Path) -> Path:
     """Refuse a root that does not exist or has no `annotations/` folder."""
-    root = Path(root)
-    if not root.is_dir():
-        raise InputError("dataset root does not exist", root)
-    if not (root / "annotations").is_dir():
-        raise InputError("not a PIE root: no annotations/ folder", root)
-    return root
+    return check_dataset_root(root, "PIE", "annotations")
 
 
 def list_videos(root: Path) -> list[str]:
@@ -105,69 +98,21 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
     root = check_root(root)
     manifest = _manifest()
     if split_type not in manifest["split_types"]:
-        raise InputError(f"unknown split type {_show(split_type)}; expected one of {manifest['split_types']}")
+        raise InputError(f"unknown split type {show(split_type)}; expected one of {manifest['split_types']}")
     sets = manifest["set_splits"]
     return {v: sets[split_video_id(v)[0]] for v in list_videos(root) if split_video_id(v)[0] in sets}
-
-
-# ------------------------------------------------------------------------------ parsing helpers
-
-
-def _parse(path: Path, root_tag: str | None) -> ET.Element:
-    if not path.exists():
-        raise InputError("annotation file is missing", path)
-    try:
-        element = ET.parse(path).getroot()
-    except ET.ParseError as error:
-        raise InputError(f"malformed XML ({_one_line(error)})", path) from None
-    except Exception as error:  # unknown encodings (LookupError), undecodable bytes, OS errors
-        raise InputError(f"unreadable XML ({_one_line(error)})", path) from None
-    if root_tag is not None and element.tag != root_tag:
-        raise InputError(f"root element is <{element.tag}>, expected <{root_tag}>", path)
-    return element
-
-
-def _float(value: str | None, path: Path, record: str, name: str) -> float:
-    try:
-        number = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise InputError(f"{name} is {_show(value)}, not a number", path, record) from None
-    if "_" in str(value):  # float() reads '1_0' as 10; no number in an XML file has an underscore
-        raise InputError(f"{name} is {_show(value)}, not a number", path, record)
-    if not math.isfinite(number) or abs(number) > MAX_COORDINATE:
-        raise InputError(f"{name} is {_show(value)}, not a finite number", path, record)
-    return number
-
-
-def _int(value: str | None, path: Path, record: str, name: str) -> int:
-    number = _float(value, path, record, name)
-    if number != int(number) or abs(number) > 2**31:
-        raise InputError(f"{name} is {_show(value)}, not an integer", path, record)
-    return int(number)
-
-
-def _encode(vocabulary: str, value: str | None, path: Path, record: str) -> int:
-    manifest = _manifest()
-    value = (value or "").strip()
-    ignored = manifest["ignored_values"].get(vocabulary, {})
-    if value in ignored:
-        return int(ignored[value])
-    words = manifest["vocabularies"][vocabulary]
-    if value not in words:
-        raise InputError(f"{vocabulary} value {_show(value)} is not one of {words}", path, record)
-    return words.index(value)
 
 
 def _task(annotations: ET.Element, path: Path) -> tuple[int, int, int]:
     task = annotations.find("meta/task")
     if task is None:
         raise InputError("no meta/task element", path)
-    n_frames = _int(task.findtext("size"), path, "meta/task/size", "frame count")
+    n_frames = integer(task.findtext("size"), path, "meta/task/size", "frame count")
     default_width, default_height = _manifest()["image_size"]["default"]
     width_text = task.findtext("original_size/width")
     height_text = task.findtext("original_size/height")
-    width = default_width if width_text is None else _int(width_text, path, "meta/task/original_size", "width")
-    height = default_height if height_text is None else _int(height_text, path, "meta/task/original_size", "height")
+    width = default_width if width_text is None else integer(width_text, path, "meta/task/original_size", "width")
+    height = default_height if height_text is None else integer(height_text, path, "meta/task/original_size", "height")
     if not (0 < n_frames <= MAX_FRAMES and 0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE):
         raise InputError(f"size {n_frames} frames {width}x{height} is outside 1..{MAX_FRAMES} frames of "
                          f"1..{MAX_IMAGE_SIDE} pixels", path, "meta/task")
@@ -181,44 +126,44 @@ def _read_track(
     element: ET.Element, index: int, n_frames: int, width: int, height: int, path: Path
 ) -> tuple[Track, int] | None:
     manifest = _manifest()
-    label = element.get("label")
-    if label != "pedestrian" and label not in manifest["object_labels"]:
-        raise InputError(f"track label {_show(label)} is not one of {['pedestrian'] + manifest['object_labels']}",
+    track_label = element.get("label")
+    if track_label != "pedestrian" and track_label not in manifest["object_labels"]:
+        raise InputError(f"track label {show(track_label)} is not one of {['pedestrian'] + manifest['object_labels']}",
                          path, f"track {index}")
-    is_pedestrian = label == "pedestrian"
+    is_pedestrian = track_label == "pedestrian"
     rows: list[tuple[int, tuple[float, float, float, float], int, dict[str, int]]] = []
     track_id: str | None = None
     object_type: int | None = None
     clipped = 0
     for box_index, box in enumerate(element.findall("box")):
-        record = f"track {_label(track_id) if track_id else index} box {box_index}"
+        record = f"track {label(track_id) if track_id else index} box {box_index}"
         outside = box.get("outside", "0").strip()
         if outside not in ("0", "1"):
-            raise InputError(f"outside is {_show(outside)}, expected 0 or 1", path, record)
+            raise InputError(f"outside is {show(outside)}, expected 0 or 1", path, record)
         if outside == "1":
             continue
-        frame = _int(box.get("frame"), path, record, "frame")
+        frame = integer(box.get("frame"), path, record, "frame")
         attributes = {a.get("name"): (a.text or "").strip() for a in box.findall("attribute")}
         box_id = attributes.get("id", "")
         if not box_id:
             raise InputError("box has no id attribute", path, record)
         if track_id is None:
             track_id = box_id
-            if label in manifest["object_type_vocabularies"]:
-                vocabulary = manifest["object_type_vocabularies"][label]
-                type_record = f"track {_label(track_id)} frame {frame}"
+            if track_label in manifest["object_type_vocabularies"]:
+                vocabulary = manifest["object_type_vocabularies"][track_label]
+                type_record = f"track {label(track_id)} frame {frame}"
                 object_type = _encode(vocabulary, attributes.get("type"), path, type_record)
         elif box_id != track_id:
-            raise InputError(f"id changes from {_show(track_id)} to {_show(box_id)} inside one track", path, record)
-        record = f"track {_label(track_id)} frame {frame}"
+            raise InputError(f"id changes from {show(track_id)} to {show(box_id)} inside one track", path, record)
+        record = f"track {label(track_id)} frame {frame}"
         if not 0 <= frame < n_frames:
             raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
-        x1, y1, x2, y2 = (_float(box.get(k), path, record, k) for k in ("xtl", "ytl", "xbr", "ybr"))
+        x1, y1, x2, y2 = (number(box.get(k), path, record, k) for k in ("xtl", "ytl", "xbr", "ybr"))
         if x2 < x1 or y2 < y1:
             raise InputError(f"box ({x1}, {y1}, {x2}, {y2}) has negative size", path, record)
         occluded = box.get("occluded", "0").strip()
         if occluded not in ("0", "1"):
-            raise InputError(f"occluded is {_show(occluded)}, expected 0 or 1", path, record)
+            raise InputError(f"occluded is {show(occluded)}, expected 0 or 1", path, record)
         values: dict[str, int] = {}
         if is_pedestrian:
             if "occlusion" in attributes:
@@ -230,29 +175,26 @@ def _read_track(
             values["nod"] = int(attributes.get("gesture") == "nod")
         else:
             occlusion = int(occluded)
-            if label == "traffic_light":
+            if track_label == "traffic_light":
                 values["state"] = _encode("traffic_light_state", attributes.get("state", "__undefined__"), path, record)
-        cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
-        cx2, cy2 = min(max(x2, 0.0), width), min(max(y2, 0.0), height)
-        if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
-            clipped += 1
-            if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
-                continue
-        rows.append((frame, (cx1, cy1, cx2, cy2), occlusion, values))
+        kept, was_clipped = clip_box((x1, y1, x2, y2), width, height)
+        clipped += int(was_clipped)
+        if kept is not None:
+            rows.append((frame, kept, occlusion, values))
     if track_id is None:
         return None
     rows.sort(key=lambda r: r[0])
     frames = np.asarray([r[0] for r in rows], dtype=np.int32)
     if len(frames) > 1 and np.any(np.diff(frames) == 0):
         duplicate = int(frames[1:][np.diff(frames) == 0][0])
-        raise InputError(f"two boxes for frame {duplicate}", path, f"track {_label(track_id)}")
+        raise InputError(f"two boxes for frame {duplicate}", path, f"track {label(track_id)}")
     if is_pedestrian:
         names = list(manifest["behaviour_map"].values()) + ["nod"]
     else:
-        names = ["state"] if label == "traffic_light" else []
+        names = ["state"] if track_label == "traffic_light" else []
     track = Track(
         track_id=track_id,
-        kind="beh" if is_pedestrian else str(label),
+        kind="beh" if is_pedestrian else str(track_label),
         frames=frames,
         boxes=np.asarray([r[1] for r in rows], dtype=np.float32).reshape(-1, 4),
         occlusion=np.asarray([r[2] for r in rows], dtype=np.int8),
@@ -263,7 +205,7 @@ def _read_track(
 
 
 def _read_attributes(path: Path, n_frames: int) -> dict[str, dict[str, int | float]]:
-    element = _parse(path, "ped_attributes")
+    element = parse_xml(path, "ped_attributes")
     manifest = _manifest()
     integers = set(manifest["integer_attributes"])
     frame_valued = set(manifest["frame_attributes"])
@@ -272,13 +214,13 @@ def _read_attributes(path: Path, n_frames: int) -> dict[str, dict[str, int | flo
     result: dict[str, dict[str, int | float]] = {}
     for index, pedestrian in enumerate(element.findall("pedestrian")):
         track_id = pedestrian.get("id")
-        record = f"pedestrian {_label(track_id) if track_id else index}"
+        record = f"pedestrian {label(track_id) if track_id else index}"
         if not track_id:
             raise InputError("pedestrian has no id", path, record)
         values: dict[str, int | float] = {}
         for name, text in pedestrian.attrib.items():
             if name in integers:
-                value = _int(text, path, record, name)
+                value = integer(text, path, record, name)
                 if name in frame_valued and not (value == -1 or 0 <= value < n_frames):
                     raise InputError(f"{name} is {value}, not -1 or a frame of the video's {n_frames}", path, record)
                 if name == "crossing" and value not in (-1, 0, 1):
@@ -287,14 +229,14 @@ def _read_attributes(path: Path, n_frames: int) -> dict[str, dict[str, int | flo
                     raise InputError(f"num_lanes is {value}, expected 0..100", path, record)
                 values[name] = value
             elif name in floats:
-                value = _float(text, path, record, name)
+                value = number(text, path, record, name)
                 if not 0.0 <= value <= 1.0:
-                    raise InputError(f"{name} is {_show(text)}, not a probability", path, record)
+                    raise InputError(f"{name} is {show(text)}, not a probability", path, record)
                 values[name] = value
             elif name in categorical:
                 values[name] = _encode(name, text, path, record)
         if track_id in result:
-            raise InputError(f"pedestrian {_show(track_id)} occurs twice", path, record)
+            raise InputError(f"pedestrian {show(track_id)} occurs twice", path, record)
         result[track_id] = values
     return result
 
@@ -350,10 +292,10 @@ def _obd_value(element: ET.Element, source: str, path: Path, record: str) -> flo
         if source in REQUIRED_OBD_FIELDS:
             raise InputError(f"{source} is missing", path, record)
         return None
-    value = _float(text, path, record, source)
-    low, high = OBD_RANGES.get(source, (-MAX_COORDINATE, MAX_COORDINATE))
+    value = number(text, path, record, source)
+    low, high = OBD_RANGES.get(source, (-MAX_MAGNITUDE, MAX_MAGNITUDE))
     if not low <= value <= high:
-        raise InputError(f"{source} is {_show(text)}, outside {low:g}..{high:g}", path, record)
+        raise InputError(f"{source} is {show(text)}, outside {low:g}..{high:g}", path, record)
     return value
 
 
@@ -362,9 +304,9 @@ def _vehicle_context(path: Path, n_frames: int, fps: float) -> dict[str, np.ndar
     context = {name: np.zeros(n_frames, np.float32) for name in fields.values()}
     known = np.zeros(n_frames, np.int8)
     if path.exists():
-        element = _parse(path, None)
+        element = parse_xml(path, None)
         for index, frame_element in enumerate(element.iter("frame")):
-            frame = _int(frame_element.get("id"), path, f"frame element {index}", "frame id")
+            frame = integer(frame_element.get("id"), path, f"frame element {index}", "frame id")
             record = f"frame {frame}"
             if not 0 <= frame < n_frames:
                 raise InputError(f"frame {frame} is outside the video's {n_frames} frames", path, record)
@@ -387,7 +329,7 @@ def read_video(root: Path, video_id: str) -> Video:
     """Read the annotation, attribute and (if present) OBD files of one video into a `Video`."""
     root = Path(root)
     path = annotation_path(root, "annotations", video_id)
-    annotations = _parse(path, "annotations")
+    annotations = parse_xml(path, "annotations")
     n_frames, width, height = _task(annotations, path)
     fps = float(_manifest()["fps"])
     tracks: list[Track] = []
@@ -400,7 +342,7 @@ def read_video(root: Path, video_id: str) -> Video:
             continue
         track, track_clipped = result
         if track.track_id in seen:
-            raise InputError(f"track id {_show(track.track_id)} occurs twice", path, f"track {index}")
+            raise InputError(f"track id {show(track.track_id)} occurs twice", path, f"track {index}")
         seen.add(track.track_id)
         clipped += track_clipped
         (tracks if track.kind == "beh" else objects).append(track)
@@ -409,18 +351,8 @@ def read_video(root: Path, video_id: str) -> Video:
         track.attributes = dict(attributes.get(track.track_id, {}))
     context = _traffic_context(objects, n_frames)
     context.update(_vehicle_context(annotation_path(root, "vehicle", video_id), n_frames, fps))
-    return Video(
-        video_id=video_id,
-        n_frames=n_frames,
-        width=width,
-        height=height,
-        fps=fps,
-        tracks=tracks,
-        context=context,
-        objects=objects,
-        scene={},
-        clipped_boxes=clipped,
-    )
+    return Video(video_id=video_id, n_frames=n_frames, width=width, height=height, fps=fps, tracks=tracks,
+                 context=context, objects=objects, scene={}, clipped_boxes=clipped)
 
 
 def intention_window(track: Track) -> np.ndarray:

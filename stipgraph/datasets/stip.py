@@ -16,43 +16,27 @@ import math
 import pickle
 import re
 from collections import Counter
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from stipgraph.datasets.manifest import load_manifest
+from stipgraph.datasets.parsing import check_dataset_root, clip_box, json_number, label, one_line, read_text, show
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 
 NAME = "stip"
 ROOT_LAYOUT = "one folder per sequence SEQ holding SEQ/new_SEQ_idx00.mkv.json (or SEQ/SEQ_idx00.mkv.json)"
 """What a STIP root holds, for the message about a folder that is not one."""
-MAX_COORDINATE = 1e7
 MAX_FRAMES = 1_000_000  # about 14 hours at 20 fps; per-frame context arrays are this long
 MAX_IMAGE_SIDE = 100_000
 MAX_MASK_PIXELS = 40_000_000
 
 
-def _manifest() -> dict:
-    return load_manifest(NAME)
-
-
-def show_value(value: object, limit: int = 60) -> str:
-    """repr of a value for a one-line message, cut to about `limit` characters."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _label(text: str) -> str:
-    """An identifier from a file as it goes into a record name: verbatim when short and printable."""
-    return text if text.isprintable() and len(text) <= 60 else show_value(text)
-
-
-def _one_line(error: BaseException, limit: int = 200) -> str:
-    """An exception's text on one line, cut to about `limit` characters."""
-    text = " ".join(f"{type(error).__name__}: {error}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+_manifest = partial(load_manifest, NAME)
+"""The STIP manifest (layout, cameras, fps, key mapping, splits)."""
 
 
 # ------------------------------------------------------------------------------ paths
@@ -60,10 +44,7 @@ def _one_line(error: BaseException, limit: int = 200) -> str:
 
 def check_root(root: Path) -> Path:
     """Refuse a root that is not a directory."""
-    root = Path(root)
-    if not root.is_dir():
-        raise InputError("dataset root does not exist", root)
-    return root
+    return check_dataset_root(root, "STIP")
 
 
 def annotation_path(root: Path, seq: str, source: str, camera: str) -> Path:
@@ -107,7 +88,7 @@ def read_splits(root: Path, split_type: str = "default") -> dict[str, str]:
     root = check_root(root)
     manifest = _manifest()
     if split_type not in manifest["split_types"]:
-        raise InputError(f"unknown split type {show_value(split_type)}; expected one of {manifest['split_types']}")
+        raise InputError(f"unknown split type {show(split_type)}; expected one of {manifest['split_types']}")
     videos = list_videos(root)
     override = root / "splits.json"
     if override.exists():
@@ -131,14 +112,14 @@ def _override_splits(table: Any, videos: set[str], path: Path, split_type: str) 
     for split, names in table.items():
         record = f"{split_type}/{split}"
         if split not in splits:
-            raise InputError(f"split {show_value(split)} is not one of {splits}", path, record)
+            raise InputError(f"split {show(split)} is not one of {splits}", path, record)
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise InputError("expected a list of sequence names", path, record)
         for name in names:
             if name not in videos:
-                raise InputError(f"names sequence {show_value(name)}, which has no front-camera annotation", path, record)
+                raise InputError(f"names sequence {show(name)}, which has no front-camera annotation", path, record)
             if name in result:
-                raise InputError(f"sequence {show_value(name)} is already in split {result[name]!r}", path, record)
+                raise InputError(f"sequence {show(name)} is already in split {result[name]!r}", path, record)
             result[name] = split
     return result
 
@@ -167,8 +148,8 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 def _duplicate_key_error(error: _DuplicateKey, path: Path) -> InputError:
     """The one-line error of a key that occurs twice: a frame key names its frame as the record."""
     if error.in_frames:
-        return InputError(f"frame key {show_value(error.key)} occurs twice", path, f"frame {_label(error.key.strip())}")
-    return InputError(f"key {show_value(error.key)} occurs twice in one object", path)
+        return InputError(f"frame key {show(error.key)} occurs twice", path, f"frame {label(error.key.strip())}")
+    return InputError(f"key {show(error.key)} occurs twice in one object", path)
 
 
 def _load_json(path: Path) -> Any:
@@ -177,7 +158,7 @@ def _load_json(path: Path) -> Any:
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as error:
-        raise InputError(f"unreadable ({_one_line(error)})", path) from None
+        raise InputError(f"unreadable ({one_line(error)})", path) from None
     try:
         return json.loads(text, object_pairs_hook=_unique_keys)
     except _DuplicateKey as error:
@@ -187,23 +168,12 @@ def _load_json(path: Path) -> Any:
     except RecursionError:
         raise InputError("malformed JSON (nested too deeply)", path) from None
     except ValueError as error:  # e.g. an integer literal too long to convert
-        raise InputError(f"malformed JSON ({_one_line(error)})", path) from None
-
-
-def _number(value: Any, path: Path, record: str, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(f"{name} is {show_value(value)}, not a number", path, record)
-    if isinstance(value, int) and abs(value) > MAX_COORDINATE:
-        raise InputError(f"{name} is {show_value(value)}, not a finite coordinate", path, record)
-    number = float(value)
-    if not math.isfinite(number) or abs(number) > MAX_COORDINATE:
-        raise InputError(f"{name} is {show_value(value)}, not a finite coordinate", path, record)
-    return number
+        raise InputError(f"malformed JSON ({one_line(error)})", path) from None
 
 
 def _integer_key(key: str, path: Path) -> int:
     if not re.fullmatch(r"\s*-?\d{1,9}\s*", str(key)):
-        raise InputError(f"frame key {show_value(key)} is not an integer", path, f"frame {_label(str(key))}")
+        raise InputError(f"frame key {show(key)} is not an integer", path, f"frame {label(str(key))}")
     number = int(key)
     if not -1 <= number < MAX_FRAMES:
         raise InputError(f"frame key {number} is outside 0..{MAX_FRAMES - 1}", path, f"frame {number}")
@@ -219,7 +189,7 @@ def _frames(path: Path) -> dict[int, list]:
     for key, objects in data["frames"].items():
         number = _integer_key(key, path)
         if number in frames:
-            raise InputError(f"frame key {show_value(key)} repeats frame {number}", path, f"frame {number}")
+            raise InputError(f"frame key {show(key)} repeats frame {number}", path, f"frame {number}")
         if not isinstance(objects, list):
             raise InputError(f"frame holds {type(objects).__name__}, not a list of objects", path, f"frame {number}")
         frames[number] = objects
@@ -250,7 +220,7 @@ def _unpickle(data: bytes, path: Path) -> Any:
     try:
         return _SafeUnpickler(io.BytesIO(data)).load()
     except Exception as error:  # a corrupt pickle can raise nearly anything
-        raise InputError(f"unreadable pickle ({_one_line(error)})", path) from None
+        raise InputError(f"unreadable pickle ({one_line(error)})", path) from None
 
 
 def load_npy(path: Path) -> np.ndarray:
@@ -268,7 +238,7 @@ def load_npy(path: Path) -> np.ndarray:
                 return np.load(path, allow_pickle=False)
             data = handle.read()
     except Exception as error:  # numpy's header parser raises ValueError, SyntaxError, TokenError, ...
-        raise InputError(f"unreadable .npy file ({_one_line(error)})", path) from None
+        raise InputError(f"unreadable .npy file ({one_line(error)})", path) from None
     array = _unpickle(data, path)
     if not isinstance(array, np.ndarray):
         raise InputError(f"holds {type(array).__name__}, not an array", path)
@@ -283,16 +253,16 @@ def read_mapping(root: Path, seq: str, camera: str) -> dict[int, int] | None:
     try:
         data = path.read_bytes()
     except OSError as error:
-        raise InputError(f"unreadable ({_one_line(error)})", path) from None
+        raise InputError(f"unreadable ({one_line(error)})", path) from None
     mapping = _unpickle(data, path)
     if not isinstance(mapping, dict):
         raise InputError(f"holds {type(mapping).__name__}, not a dict of frame indices", path)
     result: dict[int, int] = {}
     for key, value in mapping.items():
-        record = f"key {show_value(key)}"
+        record = f"key {show(key)}"
         if isinstance(key, bool) or isinstance(value, bool) or not all(
                 isinstance(v, (int, np.integer)) or (isinstance(v, str) and v.strip().isdigit()) for v in (key, value)):
-            raise InputError(f"entry {show_value(key)}: {show_value(value)} is not a pair of frame indices", path, record)
+            raise InputError(f"entry {show(key)}: {show(value)} is not a pair of frame indices", path, record)
         index, frame = int(key), int(value)
         if not (0 <= index < MAX_FRAMES and 0 <= frame < MAX_FRAMES):
             raise InputError(f"entry {index}: {frame} is outside 0..{MAX_FRAMES - 1}", path, record)
@@ -346,11 +316,11 @@ def _image_size(frames: dict[int, list], origin: dict[int, Path]) -> tuple[int, 
         for index, obj in enumerate(frames[frame]):
             if isinstance(obj, dict) and "width" in obj and "height" in obj:
                 record = f"frame {frame} object {index}"
-                width = _number(obj["width"], path, record, "width")
-                height = _number(obj["height"], path, record, "height")
+                width = json_number(obj["width"], path, record, "width")
+                height = json_number(obj["height"], path, record, "height")
                 if not (1 <= width <= MAX_IMAGE_SIDE and 1 <= height <= MAX_IMAGE_SIDE) or width != int(width) \
                         or height != int(height):
-                    raise InputError(f"image size {show_value(obj['width'])}x{show_value(obj['height'])} is not two integers in "
+                    raise InputError(f"image size {show(obj['width'])}x{show(obj['height'])} is not two integers in "
                                      f"1..{MAX_IMAGE_SIDE}", path, record)
                 return int(width), int(height)
     return None
@@ -376,27 +346,24 @@ def _tracks(
                 raise InputError(f"box is {type(box).__name__}, not an object", path, record)
             match = obj.get("matchIds")
             if isinstance(match, bool) or not isinstance(match, (str, int)) or str(match) == "":
-                raise InputError(f"matchIds is {show_value(match)}, not a track id", path, record)
-            record = f"frame {frame} track {_label(str(match))}"
-            x1, y1, x2, y2 = (_number(box.get(k), path, record, k) for k in ("x1", "y1", "x2", "y2"))
+                raise InputError(f"matchIds is {show(match)}, not a track id", path, record)
+            record = f"frame {frame} track {label(str(match))}"
+            x1, y1, x2, y2 = (json_number(box.get(k), path, record, k) for k in ("x1", "y1", "x2", "y2"))
             if x2 < x1 or y2 < y1:
                 raise InputError(f"box ({x1}, {y1}, {x2}, {y2}) has negative size", path, record)
             crossed = obj.get("crossed")
             if crossed not in (True, False, 0, 1) or isinstance(crossed, float):
-                raise InputError(f"crossed is {show_value(crossed)}, not true or false", path, record)
-            cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
-            cx2, cy2 = min(max(x2, 0.0), width), min(max(y2, 0.0), height)
-            if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
-                clipped += 1
-                if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
-                    continue
-            per_track.setdefault(str(match), []).append((frame, (cx1, cy1, cx2, cy2), int(crossed)))
+                raise InputError(f"crossed is {show(crossed)}, not true or false", path, record)
+            kept, was_clipped = clip_box((x1, y1, x2, y2), width, height)
+            clipped += int(was_clipped)
+            if kept is not None:
+                per_track.setdefault(str(match), []).append((frame, kept, int(crossed)))
     tracks = []
     for match, rows in per_track.items():
         frame_list = [r[0] for r in rows]
         if len(set(frame_list)) != len(frame_list):
             duplicate = next(f for f in frame_list if frame_list.count(f) > 1)
-            raise InputError(f"two boxes for frame {duplicate}", origin[duplicate], f"track {_label(match)}")
+            raise InputError(f"two boxes for frame {duplicate}", origin[duplicate], f"track {label(match)}")
         track_id = match if view == "front" else f"{view}:{match}"
         tracks.append(Track(
             track_id=track_id,
@@ -422,22 +389,19 @@ def read_segments(root: Path, seq: str) -> list[tuple[int, int, str]]:
         return []
     fps = int(_manifest()["fps"])
     segments = []
-    try:
-        text = path.read_text(encoding="utf-8-sig", errors="replace")
-    except OSError as error:
-        raise InputError(f"unreadable ({_one_line(error)})", path) from None
+    text = read_text(path)
     for number, line in enumerate(text.splitlines(), 1):
         head, _, tail = line.partition('"')
         if "--" not in head:
             continue
         parts = [p.strip() for p in head.split("--")]
         if len(parts) != 2:
-            raise InputError(f"expected 'MM:SS -- MM:SS', got {show_value(head.strip())}", path, f"line {number}")
+            raise InputError(f"expected 'MM:SS -- MM:SS', got {show(head.strip())}", path, f"line {number}")
         bounds = []
         for part in parts:
             match = re.fullmatch(r"(\d{1,4}):(\d{2})", part)
             if not match or int(match.group(2)) > 59:
-                raise InputError(f"time {show_value(part)} is not MM:SS", path, f"line {number}")
+                raise InputError(f"time {show(part)} is not MM:SS", path, f"line {number}")
             bounds.append((60 * int(match.group(1)) + int(match.group(2))) * fps)
         if bounds[1] >= MAX_FRAMES:
             raise InputError(f"segment ends past frame {MAX_FRAMES - 1}", path, f"line {number}")
@@ -470,7 +434,7 @@ def read_video(
             raise InputError("no front-camera annotation file", root / video_id)
         source = available[0]
     elif source not in manifest["annotation_sources"]:
-        raise InputError(f"unknown annotation source {show_value(source)}; expected one of {manifest['annotation_sources']}")
+        raise InputError(f"unknown annotation source {show(source)}; expected one of {manifest['annotation_sources']}")
     frames, origin, annotated = _camera_frames(root, video_id, front, source)
     path = annotation_path(root, video_id, source, front)
 
@@ -483,7 +447,7 @@ def read_video(
         if view == "front":
             continue
         if view not in manifest["view_offsets"]:
-            raise InputError(f"camera {camera} maps to unknown view {show_value(view)}; expected one of "
+            raise InputError(f"camera {camera} maps to unknown view {show(view)}; expected one of "
                              f"{sorted(manifest['view_offsets'])}")
         side_source = next((s for s in ("gt", "raw") if annotation_path(root, video_id, s, camera).exists()), None)
         if side_source is None:

@@ -9,7 +9,8 @@ from typing import Iterable
 import numpy as np
 
 from stipgraph.datasets.manifest import load_manifest
-from stipgraph.datasets.stip import MAX_IMAGE_SIDE, MAX_MASK_PIXELS, NAME, load_npy, show_value
+from stipgraph.datasets.parsing import show
+from stipgraph.datasets.stip import MAX_IMAGE_SIDE, MAX_MASK_PIXELS, NAME, load_npy
 from stipgraph.errors import InputError
 
 
@@ -56,7 +57,7 @@ def rle_from_string(text: str | bytes) -> list[int]:
                 raise ValueError("truncated RLE string")
             chunk = ord(text[position]) - 48
             if not 0 <= chunk < 64 or len(counts) > MAX_MASK_PIXELS:
-                raise ValueError(f"character {show_value(text[position])} is not RLE text")
+                raise ValueError(f"character {show(text[position])} is not RLE text")
             value |= (chunk & 0x1F) << shift
             more = bool(chunk & 0x20)
             position += 1
@@ -76,7 +77,7 @@ def rle_decode(rle: dict) -> np.ndarray:
     size = rle["size"]
     if (not isinstance(size, (list, tuple)) or len(size) != 2
             or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0 for v in size)):
-        raise ValueError(f"RLE size {show_value(size)} is not [height, width]")
+        raise ValueError(f"RLE size {show(size)} is not [height, width]")
     height, width = int(size[0]), int(size[1])
     if height > MAX_IMAGE_SIDE or width > MAX_IMAGE_SIDE or height * width > MAX_MASK_PIXELS:
         raise ValueError(f"RLE size {height}x{width} is too large")

@@ -30,12 +30,12 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import sys
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,7 @@ from stipgraph.extract.masks import (
 )
 from stipgraph.extract.segmenters import Segmenter, load_segmenter
 from stipgraph.extract.video import iter_frames
+from stipgraph.io import write_atomic, write_json_atomic
 from stipgraph.protocols import paper_windows, targets_from_track
 
 CHECKPOINT_FILE = "encoders.pt"
@@ -376,18 +377,6 @@ def _trunk_state(trunk: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone() for k, v in trunk.state_dict().items()}
 
 
-def _save_atomic(obj: Any, path: Path) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, temporary)
-    os.replace(temporary, path)
-
-
-def _write_text_atomic(text: str, path: Path) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(text, encoding="utf-8")
-    os.replace(temporary, path)
-
-
 def _fmt(value: Any) -> Any:
     return "" if value is None else (f"{value:.6f}" if isinstance(value, float) else value)
 
@@ -445,7 +434,7 @@ def run_pretrain(cfg: PretrainConfig) -> Path:
     }
     try:
         out.mkdir(parents=True, exist_ok=True)
-        _write_text_atomic(json.dumps(run_config, indent=2) + "\n", out / CONFIG_FILE)
+        write_json_atomic(out / CONFIG_FILE, run_config)
         metrics_handle = open(out / METRICS_FILE, "w", newline="", encoding="utf-8")
     except OSError as error:
         raise InputError(f"cannot write the run directory ({error.strerror or error})", out) from None
@@ -470,7 +459,7 @@ def run_pretrain(cfg: PretrainConfig) -> Path:
                 "config": json.loads(json.dumps({**run_config, "epoch": epoch, "metrics": row})),  # plain types only
             }
             try:
-                _save_atomic(checkpoint, checkpoint_path)
+                write_atomic(checkpoint_path, partial(torch.save, checkpoint))
             except OSError as error:
                 raise InputError(f"cannot write the checkpoint ({error.strerror or error})", checkpoint_path) from None
     return checkpoint_path
