@@ -77,3 +77,13 @@ def test_unpacked_wheel_loads_its_data_from_any_folder(wheel, tmp_path):
     assert report["manifests"] == {"jaad": "jaad", "stip": "stip", "pie": "pie"}
     assert "MIT" in report["licence"] or "Copyright" in report["licence"]
     assert report["videos"] == 206 and report["tracks"] > 0
+
+
+def test_the_wheel_carries_the_version_the_package_reports(wheel):
+    """pyproject.toml reads the version from stipgraph/version.py, the one place it is written."""
+    from stipgraph.version import __version__
+
+    assert wheel.name.startswith(f"stipgraph-{__version__}-")
+    (metadata,) = [name for name in zipfile.ZipFile(wheel).namelist() if name.endswith(".dist-info/METADATA")]
+    lines = zipfile.ZipFile(wheel).read(metadata).decode("utf-8").splitlines()
+    assert f"Version: {__version__}" in lines
