@@ -1,4 +1,5 @@
-# stipgraph: `make demo` runs the pipeline on bundled JAAD annotations; `make test` runs the tests.
+# stipgraph: `make demo` runs the pipeline on bundled JAAD annotations; `make test` runs the tests,
+# `make test-fast` all but the slow ones, `make lint` ruff over the code, tests and benchmarks.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,7 +9,7 @@ OUT ?= out
 MODE ?= geometry
 PYTEST_ARGS ?=
 
-.PHONY: install test demo features results bench clean
+.PHONY: install lint test test-fast demo features results bench clean
 
 $(BIN)/stipgraph: pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +19,15 @@ $(BIN)/stipgraph: pyproject.toml setup.py
 
 install: $(BIN)/stipgraph
 
+lint: install
+	$(BIN)/ruff check stipgraph tests benchmarks
+
 test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The suite without the tests marked slow (end-to-end runs, the fuzz campaign, the benchmarks' own tests).
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
 
 demo: install
 	$(BIN)/stipgraph demo --out $(OUT)/demo
@@ -35,7 +43,7 @@ features: install
 results: install
 	$(BIN)/python benchmarks/results.py --out $(OUT)/results --docs docs --readme README.md --jobs 2
 
-# Issue 13's benchmarks, each printing one JSON object (also kept in $(OUT)/bench/): streaming
+# The throughput benchmarks, each printing one JSON object (also kept in $(OUT)/bench/): streaming
 # (benchmarks/stream.py), one training epoch cached vs end to end, eval throughput on cached features.
 BENCHMARKS ?= stream train eval
 bench: install

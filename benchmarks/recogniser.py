@@ -7,8 +7,8 @@ four of the five folds `stipgraph cv` uses (grouped by video, the same fold seed
 fifth. `--cv CV.json` adds, for comparison, a cross-validated model's probability of crossing at the
 first future frame on the same windows (its own out-of-fold predictions, a proxy for its
 recogniser). Every AUC has a 95% interval of a bootstrap over videos and, with `--cv`, the paired
-interval of its difference from the first `--cv` model's, on the same draws. A diagnostic for issue 12: it separates what the features carry from what a learner
-makes of them.
+interval of its difference from the first `--cv` model's, on the same draws. A diagnostic: it separates
+what the features carry from what a learner makes of them.
 
     .venv/bin/python benchmarks/recogniser.py --cache out/results/jaad_geometry.h5 \
         --cv out/results/cv/paper_h30_graph.json --cv out/results/cv/paper_h30_boosted_switching.json

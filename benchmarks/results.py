@@ -74,7 +74,7 @@ TITLES = {"paper_h30": "Paper protocol, observe 30 frames, predict 30", "paper_h
 HEADLINE = {"paper_h30": ("accuracy_mean", "auc", "onset.auc"), "paper_h90": ("accuracy_mean", "auc", "onset.auc"),
             "benchmark_beh": ("accuracy", "auc_benchmark", "f1"),
             "benchmark_all": ("accuracy", "auc_benchmark", "f1")}
-"""The figures of each protocol the headline table shows (the issue's targets)."""
+"""The figures of each protocol the headline table shows (the ones the project's targets name)."""
 NAMES = {"accuracy_mean": "accuracy (mean over future frames)", "auc": "AUC", "onset.auc": "onset AUC",
          "auc_benchmark": "AUC (benchmark)", "f1": "F1", "accuracy": "accuracy"}
 COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
@@ -168,7 +168,7 @@ def difference_cell(comparison: dict[str, Any] | None, key: str) -> str:
 
 def headline(results: dict[str, dict[str, Any]], pairs: dict[str, dict[str, Any]]) -> str:
     """The README tables: per protocol family, each protocol and model with its headline figures and intervals;
-    the best model of each protocol by CV (on the middle figure, the AUC the issue's targets name) in bold, and
+    the best model of each protocol by CV (on the middle figure, the AUC) in bold, and
     the graph model's paired difference from each model on that figure."""
     lines: list[str] = []
     for family in ("paper", "benchmark"):
