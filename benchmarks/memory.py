@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     report["extraction"] = extraction
     if training:
-        for mode, runs in training.items():
+        for runs in training.values():
             runs.update(_ratios(runs[small], runs[large], keys + ("held_arrays_mb", "train_windows")))
         training["resident"]["note"] = ("holds every train and val track (resident_mb 0): held_arrays_mb grows "
                                         "with the number of windows")

@@ -154,7 +154,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.replace(temporary, path)
     except OSError as error:
         temporary.unlink(missing_ok=True)
-        raise _name_target(error, temporary, path)
+        _name_target(error, temporary, path)
+        raise
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise

@@ -103,7 +103,7 @@ def test_targets_feed_both_protocols(tiny_cache):
 def test_context_manager_closes_the_file(tiny_cache):
     with open_cache(tiny_cache) as cache:
         video = cache.videos()[0]
-    with pytest.raises(Exception):
+    with pytest.raises(InputError, match="unreadable group"):
         cache.load_context(video)
 
 

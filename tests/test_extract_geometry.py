@@ -195,7 +195,7 @@ def _perturb_after(video: Video, last_frame: int, seed: int) -> Video:
         shift = rng.uniform(-50, 50, size=(int(later.sum()), 1)).astype(np.float32)
         track.boxes[later] = np.clip(track.boxes[later] + shift, 0, [video.width, video.height] * 2)
         track.occlusion[later] = rng.integers(0, 3, size=int(later.sum()))
-    for name, values in changed.context.items():
+    for values in changed.context.values():
         values[last_frame + 1 :] = rng.integers(0, 2, size=len(values) - last_frame - 1)
     return changed
 

@@ -321,8 +321,11 @@ def test_switching_logits_follow_the_two_state_formula():
     k = torch.arange(1, 6, dtype=torch.float64)
     never = torch.full((1, 5), -40.0, dtype=torch.float64)
     half = torch.zeros((1, 5), dtype=torch.float64)
-    prob = lambda now, start, stop: torch.sigmoid(switching_logits(torch.tensor([[now]], dtype=torch.float64),
-                                                                   torch.stack([start, stop], dim=-1)))[0]
+
+    def prob(now: float, start: torch.Tensor, stop: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(switching_logits(torch.tensor([[now]], dtype=torch.float64),
+                                              torch.stack([start, stop], dim=-1)))[0]
+
     torch.testing.assert_close(prob(-40.0, half, never), 1 - 0.5 ** k, atol=1e-4, rtol=0)  # not crossing: starts
     torch.testing.assert_close(prob(40.0, never, half), 0.5 ** k, atol=1e-4, rtol=0)  # crossing: stops
     torch.testing.assert_close(prob(0.0, never, never), torch.full((5,), 0.5, dtype=torch.float64))

@@ -51,6 +51,9 @@ def test_intervals_contain_their_mean_and_the_point_estimate_is_inside():
     assert result["onset"]["auc"]["ci95"][0] <= point["onset"]["auc"] <= result["onset"]["auc"]["ci95"][1]
     narrow = metric_intervals(np.tile(labels, (4, 1)), np.tile(prob, (4, 1)),
                               np.concatenate([videos + f"_{i}" for i in range(4)]), draws=300, seed=0)
-    width = lambda r: r["auc"]["ci95"][1] - r["auc"]["ci95"][0]
+
+    def width(r: dict) -> float:
+        return r["auc"]["ci95"][1] - r["auc"]["ci95"][0]
+
     assert width(narrow) < width(result)  # four times the videos, a narrower interval
     assert interval([None, None]) is None

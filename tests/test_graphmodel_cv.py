@@ -49,7 +49,7 @@ def test_folds_are_disjoint_by_video_and_hold_both_classes():
     folds = assign_folds(videos, labels, 5, seed=0)
     assert sorted(v for fold in folds for v in fold) == sorted(set(videos))
     for fold in folds:
-        assert len({int(l) for l in labels[np.isin(videos, fold)]}) == 2
+        assert len({int(label) for label in labels[np.isin(videos, fold)]}) == 2
     assert assign_folds(videos, labels, 5, seed=0) == folds and assign_folds(videos, labels, 5, seed=1) != folds
     with pytest.raises(InputError, match="folds must be in 2..20"):
         assign_folds(videos, labels, 21, seed=0)

@@ -1,4 +1,4 @@
-"""Evaluation of a tiny trained run: DESIGN.md keys, horizons, JSON output, refusals."""
+"""Evaluation of a tiny trained run: its metric keys, horizons, JSON output, refusals."""
 
 from __future__ import annotations
 

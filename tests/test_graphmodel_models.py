@@ -101,7 +101,10 @@ def test_edge_weights_follow_formula_and_ignore_padding():
     # sigmoid of a dot product of two ReLUs is at least 1/2
     assert torch.all(weights[..., 1:][mask] >= 0.5) and torch.all(weights[..., 0] >= 0.5)
     # recompute w_i = sigmoid(ReLU(P[v_a, s_i]) . ReLU(Q v_o(i))) from the submodules
-    std = lambda name, x: (x - getattr(model, f"{name}_mean")) / getattr(model, f"{name}_std")
+
+    def std(name: str, x: torch.Tensor) -> torch.Tensor:
+        return (x - getattr(model, f"{name}_mean")) / getattr(model, f"{name}_std")
+
     v_a, _ = model.pedestrian_gru(model.embed_pedestrian(std("pedestrian", inputs["pedestrian"])))
     v_o = model.embed_object(std("objects", inputs["objects"]))
     s = std("spatial", inputs["spatial"])
@@ -194,7 +197,10 @@ def approaching_scenes(n, frames, seed):
     objects[:, :, 1:, 1] = -1.0
     mask = np.ones((n, frames, n_objects), dtype=bool)
     mask[:, :, 2] = rng.random((n, frames)) > 0.5
-    as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32)
+
+    def as_tensor(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=torch.float32)
+
     inputs = {
         "pedestrian": as_tensor(rng.normal(0, 1, (n, frames, 6))),
         "context": as_tensor(rng.normal(0, 1, (n, frames, 4))),

@@ -107,7 +107,10 @@ def test_a_weights_file_that_is_not_weights_is_one_line_and_never_unpickled(trai
 def test_same_seed_same_metrics(tiny_cache, tmp_path):
     first = train.run(small_config(tiny_cache, tmp_path / "a", epochs=1))
     second = train.run(small_config(tiny_cache, tmp_path / "b", epochs=1))
-    drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+
+    def drop(rows: list[dict]) -> list[dict]:
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+
     assert drop(first["history"]) == drop(second["history"])
     a = torch.load(tmp_path / "a" / "model.pt", weights_only=True)["state_dict"]
     b = torch.load(tmp_path / "b" / "model.pt", weights_only=True)["state_dict"]

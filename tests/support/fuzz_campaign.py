@@ -11,6 +11,7 @@ from __future__ import annotations
 import tempfile
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
@@ -206,7 +207,7 @@ def run(
             mutation = mutate(target.original, seed * 1_000_003 + index)
             path = sandbox.write(target.relative, mutation.data)
             try:
-                outcome = judge(lambda: target.read(sandbox.root), path, target.check, timeout)
+                outcome = judge(partial(target.read, sandbox.root), path, target.check, timeout)
             finally:
                 sandbox.restore(target.relative)
             summary["tried"] += 1

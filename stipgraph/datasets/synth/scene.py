@@ -392,7 +392,7 @@ def simulate_scene(
         occupied = any(a.cross[t] for a in candidates)
         _step(ego, _target_speed(ego, str(light[t]), occupied, None), dt)
         ordered = sorted(drivers, key=lambda item: -item[1].front)
-        for index, (agent, driver) in enumerate(ordered):
+        for index, (_, driver) in enumerate(ordered):
             leader = None
             if index > 0:
                 ahead = ordered[index - 1][1]

@@ -320,7 +320,8 @@ def _write_pie_video(root: Path, set_id: str, video: str, scene: Scene, footage:
             track_id = f"{set_number}_{video_number}_{serial}"
             irrelevant = agent.role == "bystander"
 
-            def pedestrian_box(box: ET.Element, t: int, agent: Agent = agent, irrelevant: bool = irrelevant) -> None:
+            def pedestrian_box(box: ET.Element, t: int, agent: Agent = agent, irrelevant: bool = irrelevant,
+                               occlusion: dict[int, int] = occlusion) -> None:
                 _attribute(box, "occlusion", OCCLUSION_WORDS[occlusion[t]])
                 _attribute(box, "action", "walking" if agent.walking[t] else "standing")
                 gesture = "hand_ack" if agent.gesture[t] else "nod" if agent.nodding[t] else "__undefined__"

@@ -2,7 +2,7 @@
 window input tensors -> crossing logits.
 
 Node order in every per-frame graph: 0 the pedestrian, 1 the context node, 2.. the N (padded)
-objects. See DESIGN.md "The model" and Liu et al. section III. One deviation is a default that
+objects. See Liu et al. section III. One deviation is a default that
 config can undo: the adjacency is row-normalised (`adjacency_norm="row"`); the paper's
 unnormalised A is `adjacency_norm="none"`. Every ablation of the paper is a `ModelConfig` switch
 of the one `GraphIntentModel`. Every crossing network (`models.sequence` too) shares one forward
