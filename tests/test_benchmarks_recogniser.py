@@ -8,9 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "recogniser.py"
 
 
+@pytest.mark.slow
 def test_recogniser_diagnostic_scores_every_learner_on_every_feature_set(tiny_cache, tmp_path):
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
     window = ["--folds", "2", "--obs", "10", "--horizon", "6"]

@@ -10,12 +10,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from stipgraph.export import write_onnx
 from stipgraph.graphmodel.models.online import OnlineGraphStep
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "stream.py"
 
 
+@pytest.mark.slow
 def test_stream_benchmark_prints_latencies_and_settings():
     args = [sys.executable, str(SCRIPT), "--pedestrians", "1", "3", "--recipe", "paper", "--hidden", "16", "--obs", "5",
             "--horizon", "4",
@@ -40,6 +43,7 @@ def _stream_module(monkeypatch):
     return module
 
 
+@pytest.mark.slow
 def test_stream_benchmark_times_an_exported_step_beside_its_own_and_refuses_another_network(tmp_path, monkeypatch):
     common = ["--recipe", "paper", "--hidden", "16", "--obs", "5", "--horizon", "4"]
     stream = _stream_module(monkeypatch)

@@ -134,6 +134,7 @@ def test_features_train_eval_round_trip(two_video_root, tmp_path):
 
 
 @pytest.mark.parametrize("dataset", ["stip", "pie"])
+@pytest.mark.slow
 def test_sample_features_are_synthetic_and_say_so_first(tmp_path, dataset):
     out = tmp_path / "out" / f"{dataset}.h5"
     result = invoke("features", "--dataset", dataset, "--sample", "--out", out, "--no-progress")
@@ -144,6 +145,7 @@ def test_sample_features_are_synthetic_and_say_so_first(tmp_path, dataset):
     assert (tmp_path / "out" / f"synthetic_{dataset}" / "synthetic_report.json").exists()
 
 
+@pytest.mark.slow
 def test_sample_jaad_features_read_the_bundled_annotations(jaad_root, tmp_path):
     """`--sample` reads the 206 bundled videos; one shard of them keeps the test short."""
     out = tmp_path / "jaad.h5"

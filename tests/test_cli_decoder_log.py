@@ -36,6 +36,7 @@ def fresh_environment() -> dict[str, str]:
 
 
 @pytest.mark.parametrize("clip", ["cut", "text"])
+@pytest.mark.slow
 def test_visual_features_of_a_bad_clip_print_one_line(make_jaad_root, tmp_path, clip):
     root = make_jaad_root(train=[VIDEO])
     path = root / "JAAD_clips" / f"{VIDEO}.mp4"

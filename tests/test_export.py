@@ -70,6 +70,7 @@ def test_torchscript_reproduces_pytorch(run_dir, tmp_path):
     assert_close(dict(zip(step.output_names, (v.numpy() for v in found))), expected)
 
 
+@pytest.mark.slow
 def test_onnx_reproduces_pytorch(run_dir, tmp_path):
     import onnxruntime
 
@@ -129,6 +130,7 @@ def test_export_never_overwrites_the_runs_own_files(run_dir, tmp_path):
     assert done.exit_code == again.exit_code == 0, again.output  # a file of its own beside the run is fine
 
 
+@pytest.mark.slow
 def test_the_package_imports_without_onnx():
     import subprocess
     import sys

@@ -117,6 +117,7 @@ def test_wrong_weights_file_is_an_input_error(tmp_path):
         load_encoder("imagenet", weights_file=garbage)
 
 
+@pytest.mark.slow
 def test_pretrain_checkpoint_roles(tmp_path):
     with torch.random.fork_rng():
         torch.manual_seed(1)

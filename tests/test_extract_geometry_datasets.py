@@ -253,6 +253,7 @@ def test_manifest_context_block_comes_first_and_a_dataset_without_any_is_refused
 
 
 @pytest.mark.parametrize("dataset", ["stip", "pie"])
+@pytest.mark.slow
 def test_synthetic_geometry_features_train_and_evaluate(dataset, tmp_path):
     from stipgraph.datasets import synth
     from stipgraph.graphmodel.evaluation import evaluate
@@ -312,6 +313,7 @@ def _traced_peak(root: Path, out: Path) -> int:
         tracemalloc.stop()
 
 
+@pytest.mark.slow
 def test_extraction_peak_memory_does_not_grow_with_the_number_of_videos(tmp_path):
     from stipgraph.datasets import synth
 

@@ -66,6 +66,7 @@ def kill_after_parts(process: subprocess.Popen, out: Path, count: int, timeout: 
 
 
 @pytest.mark.parametrize("killed_after", [1, 5])
+@pytest.mark.slow
 def test_sigkill_midway_then_rerun_equals_a_clean_run(small_jaad_root, clean_cache, tmp_path, killed_after):
     out = tmp_path / "c.h5"
     videos = jaad.list_videos(small_jaad_root)
@@ -84,6 +85,7 @@ def test_sigkill_midway_then_rerun_equals_a_clean_run(small_jaad_root, clean_cac
     assert check_cache(out).ok
 
 
+@pytest.mark.slow
 def test_sigkill_then_rerun_through_the_cli_again(small_jaad_root, clean_cache, tmp_path):
     out = tmp_path / "c.h5"
     parts = kill_after_parts(start_features(small_jaad_root, out, seconds_per_video=0.4), out, 2)

@@ -55,6 +55,7 @@ def run(synth_root, tmp_path_factory):
     return path, out, time.perf_counter() - started
 
 
+@pytest.mark.slow
 def test_one_epoch_writes_checkpoint_config_and_metrics(run):
     path, out, seconds = run
     assert path == out / CHECKPOINT_FILE and path.is_file()
@@ -74,6 +75,7 @@ def test_one_epoch_writes_checkpoint_config_and_metrics(run):
     assert not list(out.glob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_checkpoint_loads_as_both_encoders_with_trained_weights(run):
     path, _, _ = run
     images = np.random.default_rng(0).integers(0, 256, (3, SIZE, SIZE, 3), dtype=np.uint8)
@@ -126,6 +128,7 @@ def test_bad_options_and_missing_inputs_are_input_errors(synth_root, tmp_path):
         run_pretrain(config(broken, tmp_path / "e"))
 
 
+@pytest.mark.slow
 def test_a_checkpoint_write_that_fails_keeps_the_earlier_checkpoint_and_no_temporary_file(run, synth_root,
                                                                                           tmp_path, monkeypatch):
     """The checkpoint goes through stipgraph.io: a disk that fills up half-way through torch.save leaves

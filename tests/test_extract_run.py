@@ -81,6 +81,7 @@ def count_calls(monkeypatch) -> list[str]:
     return calls
 
 
+@pytest.mark.slow
 def test_interrupted_run_keeps_finished_videos_and_resumes_to_the_clean_result(
     small_jaad_root, tmp_path, clean_cache, monkeypatch
 ):

@@ -321,6 +321,7 @@ def test_stip_side_views(tmp_path):
     assert [(v.view, v.video_path.name) for v in with_objects] == [("left", "s_idx98.mkv"), ("right", "s_idx99.mkv")]
 
 
+@pytest.mark.slow
 def test_synthetic_jaad_video_end_to_end(tmp_path):
     from stipgraph.datasets import jaad, synth
 
@@ -340,6 +341,7 @@ def test_synthetic_jaad_video_end_to_end(tmp_path):
         np.testing.assert_array_equal(features["tracks"][track_.track_id]["object_class"], want["object_class"])
 
 
+@pytest.mark.slow
 def test_synthetic_stip_three_cameras_and_instances(tmp_path):
     from stipgraph.datasets import stip, synth
     from stipgraph.extract.segmenters import StipInstanceSegmenter

@@ -110,6 +110,7 @@ def jaad_copy(built, tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("dataset", ["jaad", "stip", "pie"])
+@pytest.mark.slow
 def test_visual_cache_then_train_and_eval(built, dataset, tmp_path):
     root, cache = built(dataset)
     reader = get_reader(dataset)
@@ -163,6 +164,7 @@ def test_stip_three_cameras_join_side_tracks_and_front_only_leaves_them_out(buil
         assert json.loads(handle.attrs["config_json"])["visual"]["cameras"] == {"idx00": "front"}
 
 
+@pytest.mark.slow
 def test_missing_imagenet_weights_exit_2_before_anything_is_written(jaad_copy, tmp_path):
     torch_home = tmp_path / "empty_torch_home"
     out = tmp_path / "c.h5"
@@ -179,6 +181,7 @@ def test_missing_imagenet_weights_exit_2_before_anything_is_written(jaad_copy, t
     assert not parts_dir(out).exists()
 
 
+@pytest.mark.slow
 def test_unreadable_video_keeps_finished_videos_and_resumes(built, jaad_copy, tmp_path, monkeypatch):
     _, clean = built("jaad")
     videos = jaad.list_videos(jaad_copy)
@@ -198,6 +201,7 @@ def test_unreadable_video_keeps_finished_videos_and_resumes(built, jaad_copy, tm
     assert video_digests(out) == video_digests(clean)
 
 
+@pytest.mark.slow
 def test_shorter_video_keeps_finished_videos_refuses_other_options_and_resumes(built, jaad_copy, tmp_path, monkeypatch):
     _, clean = built("jaad")
     videos = jaad.list_videos(jaad_copy)

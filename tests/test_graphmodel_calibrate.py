@@ -104,6 +104,7 @@ def test_eval_reports_ece_before_and_after_and_draws_the_diagram(run_dir, tiny_c
     assert json.loads((tmp_path / "val.json").read_text()) == result
 
 
+@pytest.mark.slow
 def test_other_splits_use_the_val_temperature_refitted_only_on_val(run_dir, tiny_cache, tmp_path):
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)

@@ -134,11 +134,13 @@ def fit_and_score(name, scenes, epochs, hidden=16, frames=6, horizon=3):
 
 
 @pytest.mark.parametrize("name", ["gru_boxes", "cnn1d"])
+@pytest.mark.slow
 def test_pedestrian_baselines_learn_a_planted_trend(name):
     accuracy = fit_and_score(name, trend_scenes, epochs=12)
     assert accuracy > 0.9, accuracy  # chance is about 0.5
 
 
+@pytest.mark.slow
 def test_concat_learns_a_planted_object_rule():
     accuracy = fit_and_score("concat", pooled_object_scenes, epochs=8)
     assert accuracy > 0.9, accuracy
@@ -173,6 +175,7 @@ def test_constant_velocity_learns_where_the_box_will_be():
     assert accuracy > 0.9, accuracy
 
 
+@pytest.mark.slow
 def test_boosted_learns_a_motion_rule():
     frames, offsets = 10, np.arange(1, 6, dtype=np.float64)
 
@@ -203,6 +206,7 @@ def test_window_boxes_come_from_the_context_spatial_input(tiny_cache):
 
 @pytest.mark.parametrize("name", CLASSICAL_MODELS)
 @pytest.mark.parametrize("protocol", ["paper", "benchmark"])
+@pytest.mark.slow
 def test_classical_run_directory_and_prediction(tiny_cache, tmp_path: Path, name, protocol):
     paper = protocol == "paper"
     fewer_bags = {"gate_bags": 2} if name == "boosted_switching" else {}  # the default's 5 fits: a test of their own
@@ -291,6 +295,7 @@ class PlantedSamples:
         return self.observed, np.ones_like(self.observed, dtype=bool)
 
 
+@pytest.mark.slow
 def test_boosted_switching_learns_a_planted_two_state_rule():
     horizon = 4
     train_set, test_set = PlantedSamples(400, 10, horizon, 0), PlantedSamples(300, 10, horizon, 1)
@@ -304,6 +309,7 @@ def test_boosted_switching_learns_a_planted_two_state_rule():
     assert ((gate > 0.5) == test_set.observed[:, -1]).mean() > 0.95
 
 
+@pytest.mark.slow
 def test_boosted_switching_fits_its_recogniser_on_denser_train_windows(tiny_cache, tmp_path: Path, monkeypatch):
     seen = {}
     original = baselines.fit_switching

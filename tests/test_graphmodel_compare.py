@@ -85,6 +85,7 @@ def test_compare_command_pairs_two_cross_validations_of_the_same_windows(split_c
     assert load_pooled(tmp_path / "graph" / "cv.json").prob.shape[0] == 1
 
 
+@pytest.mark.slow
 def test_compare_refuses_other_windows_and_a_missing_pooled_file(split_cache, tmp_path):
     run_cv(cv_config(split_cache, tmp_path / "h6", folds=2, model="boosted"))
     run_cv(cv_config(split_cache, tmp_path / "h4", folds=2, model="boosted", horizon_frames=4))

@@ -82,6 +82,7 @@ def runs(tiny_cache, tmp_path_factory) -> dict[str, object]:
             "folder": folder}
 
 
+@pytest.mark.slow
 def test_two_processes_train_what_one_process_trains(runs):
     """Close means: losses within 1e-5 (relative), val metrics within 1e-4, weights within 1e-5.
 
@@ -162,6 +163,7 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_rank_zero_results_errors_and_batch_losses_reach_every_rank(tmp_path):
     """Two gloo ranks (torch.multiprocessing, torchrun's environment variables): `from_main` gives rank 0's result
     everywhere, and its error too (PeerFailed elsewhere); `combine` turns each share's mean into the batch mean."""

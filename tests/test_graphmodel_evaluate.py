@@ -144,6 +144,7 @@ def test_classical_runs_are_trained_and_evaluated_through_the_same_entry_points(
     assert (tmp_path / "calibration.json").is_file()
 
 
+@pytest.mark.slow
 def test_report_figures_from_eval_json_and_metrics_csv(run_dir, tiny_cache, tmp_path):
     from stipgraph.graphmodel.evaluation import report
 

@@ -177,6 +177,7 @@ def test_padded_nodes_change_nothing(norm):
     assert not out["edge_weights"][:, :, 3:].any()
 
 
+@pytest.mark.slow
 def test_planted_rule_is_learned():
     # label: some real node at the last frame has feature 0 > 1; the context is noise; 0..5 real nodes
     generator = torch.Generator().manual_seed(0)
@@ -241,6 +242,7 @@ def trained(tiny_cache, tmp_path_factory):
     return out, train.run(small_config(tiny_cache, out))
 
 
+@pytest.mark.slow
 def test_run_directory_and_checkpoint(trained):
     out, summary = trained
     assert {"model.pt", "last.pt", "config.json", "metrics.csv", "calibration.json", "train.log"} <= {
@@ -259,6 +261,7 @@ def test_run_directory_and_checkpoint(trained):
     assert summary["val"]["samples"] == summary["val_windows"] > 0 and summary["temperature"] > 0
 
 
+@pytest.mark.slow
 def test_location_trains_through_the_shared_trainer(tiny_cache, tmp_path, monkeypatch):
     """Early stopping, the LR schedule, resume and the non-finite guard are the trainer's, for location too."""
     stopped = train.run(small_config(tiny_cache, tmp_path / "stop", epochs=8, patience=1, lr=1e-9))
@@ -274,6 +277,7 @@ def test_location_trains_through_the_shared_trainer(tiny_cache, tmp_path, monkey
         train.run(small_config(tiny_cache, tmp_path / "nan"))
 
 
+@pytest.mark.slow
 def test_eval_metrics_and_horizon(trained, tiny_cache, tmp_path):
     out, summary = trained
     result = location_eval(tiny_cache, out, json_out=tmp_path / "m.json")

@@ -153,6 +153,7 @@ def test_feature_stats_standardise_inputs():
     assert "pedestrian_mean" in model.state_dict()
 
 
+@pytest.mark.slow
 def test_overfits_a_handful_of_samples():
     torch.manual_seed(0)
     model = GraphIntentModel(small_config(hidden_size=32))

@@ -56,6 +56,7 @@ def test_a_shorter_window_padded_by_its_first_row_has_its_own_summary(length):
         assert np.abs(whole - expected).max() > 1e-3
 
 
+@pytest.mark.slow
 def test_training_standardises_and_penalises_the_wide_path(tiny_cache, tmp_path):
     run_dir = train_run(tiny_cache, tmp_path / "run", future_head="switching", wide=True, wide_start=True,
                         wide_weight_decay=0.05)

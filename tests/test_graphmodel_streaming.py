@@ -81,6 +81,7 @@ def test_streaming_holds_at_most_its_budget_and_reads_each_track_about_once(pair
     assert resident.store.peak_bytes > TINY_MB * 1e6  # the resident set holds everything
 
 
+@pytest.mark.slow
 def test_training_streams_when_the_split_exceeds_its_budget(tiny_cache, tmp_path):
     cfg = train_config(cache=tiny_cache, out=tmp_path / "run", obs_frames=8, horizon_frames=5, stride_frames=7,
                       subset="all", epochs=2, hidden_size=16, edge_dim=8, num_threads=1, progress=False,
@@ -91,6 +92,7 @@ def test_training_streams_when_the_split_exceeds_its_budget(tiny_cache, tmp_path
     assert again["val"] == summary["val"]
 
 
+@pytest.mark.slow
 def test_cli_set_overrides_reach_the_run_config(tiny_cache, tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(main, [

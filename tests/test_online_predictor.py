@@ -60,6 +60,7 @@ def val_videos(root):
 
 
 @pytest.mark.parametrize("runtime", ["eager", "torchscript", "onnxruntime"])
+@pytest.mark.slow
 def test_graph_model_online_equals_eval(graph_run, tiny_cache, small_jaad_root, runtime):
     worst, predictor = compare_with_eval(graph_run, tiny_cache, small_jaad_root, val_videos(small_jaad_root),
                                          torchscript=runtime == "torchscript", onnxruntime=runtime == "onnxruntime")
@@ -72,6 +73,7 @@ def test_one_runtime_at_a_time(graph_run):
         OnlinePredictor.load(graph_run, 1920, 1080, torchscript=True, onnxruntime=True)
 
 
+@pytest.mark.slow
 def test_window_buffer_model_online_equals_eval(tiny_cache, small_jaad_root, tmp_path):
     run_dir = train_run(tiny_cache, tmp_path / "cnn", model="cnn1d")
     worst, predictor = compare_with_eval(run_dir, tiny_cache, small_jaad_root, val_videos(small_jaad_root))
@@ -80,6 +82,7 @@ def test_window_buffer_model_online_equals_eval(tiny_cache, small_jaad_root, tmp
 
 
 @pytest.mark.parametrize("dataset, seed", [("pie", 2), ("stip", 2)])
+@pytest.mark.slow
 def test_geometry_online_equals_eval_with_objects_and_ego_motion(dataset, seed, tmp_path):
     """Synthetic PIE (traffic objects with their own motion, ego motion from OBD over a trailing window) and
     STIP (three cameras on one canvas): the objects and context the readers give, frame by frame."""

@@ -37,6 +37,7 @@ def visual_run(tmp_path_factory):
     return root, cache, run_dir
 
 
+@pytest.mark.slow
 def test_visual_online_equals_eval(visual_run):
     root, cache, run_dir = visual_run
     expected = eval_probabilities(run_dir, cache)
@@ -60,6 +61,7 @@ def test_visual_online_equals_eval(visual_run):
     assert worst < 1e-5, worst
 
 
+@pytest.mark.slow
 def test_visual_mode_needs_the_image_and_the_cache(visual_run, tmp_path):
     root, _, run_dir = visual_run
     predictor = OnlinePredictor.load(run_dir, WIDTH, HEIGHT)

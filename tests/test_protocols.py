@@ -73,11 +73,13 @@ def jaad_targets(jaad_root):
     return targets
 
 
+@pytest.mark.slow
 def test_benchmark_counts_on_default_jaad_train(jaad_targets):
     assert len(benchmark_windows(jaad_targets["train"], "beh")) == 2134
     assert len(benchmark_windows(jaad_targets["train"], "all")) == 8613
 
 
+@pytest.mark.slow
 def test_paper_windows_on_jaad_are_behaviour_tracks_only(jaad_targets):
     windows = paper_windows(jaad_targets["val"], 30, 30, 10)
     behaviour = {t.track for t in jaad_targets["val"] if t.kind == "beh"}
