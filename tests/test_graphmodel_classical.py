@@ -361,6 +361,7 @@ def test_ego_lateral_motion_removes_the_drift_of_driving_forward():
     assert still.shape == (1, 3 * lags + 3)
 
 
+@pytest.mark.slow
 def test_recogniser_bags_resample_videos_and_average():
     rng = np.random.default_rng(0)
     features = rng.normal(size=(600, 3))

@@ -213,6 +213,7 @@ def approaching_scenes(n, frames, seed):
     return inputs, torch.as_tensor(labels, dtype=torch.float32)
 
 
+@pytest.mark.slow
 def test_learns_a_planted_rule_well_above_chance():
     torch.manual_seed(0)
     frames, horizon = 8, 4
