@@ -1,4 +1,4 @@
-"""Evaluation of a tiny trained run: DESIGN.md keys, horizons, JSON output, refusals."""
+"""Evaluation of a tiny trained run: its metric keys, horizons, JSON output, refusals."""
 
 from __future__ import annotations
 
@@ -144,6 +144,7 @@ def test_classical_runs_are_trained_and_evaluated_through_the_same_entry_points(
     assert (tmp_path / "calibration.json").is_file()
 
 
+@pytest.mark.slow
 def test_report_figures_from_eval_json_and_metrics_csv(run_dir, tiny_cache, tmp_path):
     from stipgraph.graphmodel.evaluation import report
 
