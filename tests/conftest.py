@@ -22,7 +22,7 @@ TEST_VIDEO = SMALL_VAL[2]
 benchmark (cut length >= 76); together they hold crossing, non-crossing and irrelevant
 tracks, bystanders, group boxes and occlusion."""
 
-ANNOTATION_KINDS = ("annotations", "attributes", "traffic", "vehicle")
+ANNOTATION_KINDS = ("annotations", "attributes", "traffic", "vehicle", "appearance")
 
 
 def copy_jaad_videos(

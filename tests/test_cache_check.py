@@ -198,10 +198,10 @@ def test_missing_foreign_and_old_files_are_reported(tiny_cache, tmp_path):
     assert check_cache(tmp_path / "text.h5").problems[0].message == "not an HDF5 file"
     path = copy_cache(tiny_cache, tmp_path)
     with h5py.File(path, "r+") as handle:
-        handle.attrs["schema_version"] = 1
+        handle.attrs["schema_version"] = 2
     (problem,) = check_cache(path).problems
-    assert "schema version 1, this stipgraph reads 2" in problem.message and problem.video is None
-    with pytest.raises(InputError, match="schema version 1"):
+    assert "schema version 2, this stipgraph reads 3" in problem.message and problem.video is None
+    with pytest.raises(InputError, match="schema version 2"):
         open_cache(path)
 
 

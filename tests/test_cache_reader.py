@@ -151,7 +151,8 @@ def _edit_root(path, **attributes):
     [
         ({"schema": "someone-elses-cache"}, "not a stipgraph feature cache"),
         ({"schema": None}, "not a stipgraph feature cache"),
-        ({"schema_version": 1}, "schema version 1, this stipgraph reads 2"),
+        ({"schema_version": 1}, "schema version 1, this stipgraph reads 3"),
+        ({"schema_version": 2}, "cache schema version 2, this stipgraph reads 3; re-extract it with `stipgraph features`"),
         ({"complete": False}, "incomplete cache"),
         ({"pedestrian_fields": "not json ["}, "pedestrian_fields"),
         ({"index_sha256": "0" * 64}, "does not belong"),

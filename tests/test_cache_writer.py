@@ -30,7 +30,7 @@ DOCUMENTED_ROOT_ATTRIBUTES = {
     "schema", "schema_version", "dataset", "mode", "encoder", "weights", "preprocessing", "spatial_fields",
     "pedestrian_fields", "context_fields", "object_fields", "object_classes", "config_json", "config_hash",
     "fps", "complete", "stipgraph_version", "index_sha256", "videos", "n_videos", "n_tracks", "shard",
-    "attributes_sha256",
+    "attributes_sha256", "appearance_groups", "orientation_fields", "appearance_fields",
 }  # fmt: skip
 TRACK_DTYPES = {
     "frames": np.int32, "boxes": np.float32, "pedestrian": np.float32, "object_offsets": np.int64,
@@ -51,7 +51,7 @@ def test_root_attributes(tiny_cache, small_jaad_root):
     with h5py.File(tiny_cache, "r") as cache:
         attrs = dict(cache.attrs)
     assert set(attrs) == DOCUMENTED_ROOT_ATTRIBUTES
-    assert attrs["schema"] == "stipgraph-cache" and attrs["schema_version"] == 2
+    assert attrs["schema"] == "stipgraph-cache" and attrs["schema_version"] == 3
     identity = (attrs["dataset"], attrs["mode"], attrs["encoder"], attrs["weights"])
     assert identity == ("jaad", "geometry", "geometry-v1", "none")
     assert attrs["preprocessing"] == "{}" and bool(attrs["complete"]) is True and attrs["fps"] == 30.0

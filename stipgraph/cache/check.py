@@ -81,6 +81,15 @@ def root_problems(handle: h5py.File, path: Path) -> tuple[dict[str, Any] | None,
         attrs.get("n_videos") != len(videos) or videos != sorted(set(videos))
     ):
         problems.append(InputError("root attributes videos / n_videos are not a sorted list and its length", path))
+    groups = attrs["appearance_groups"]
+    if not (isinstance(groups, list) and groups == [name for name in schema.APPEARANCE_GROUPS if name in groups]):
+        problems.append(InputError(f"root attribute appearance_groups {groups!r} is not a list of "
+                                   f"{list(schema.APPEARANCE_GROUPS)} in that order", path))
+        attrs["appearance_groups"] = []
+    for name, fields in schema.APPEARANCE_GROUPS.items():
+        if attrs[f"{name}_fields"] != list(fields):
+            problems.append(InputError(f"root attribute {name}_fields differs from this stipgraph's {list(fields)}",
+                                       path))
     shard = attrs["shard"]
     if shard is not None and not (
         isinstance(shard, dict) and {"index", "count", "n_videos_total", "videos_sha256"} <= set(shard)
@@ -163,6 +172,7 @@ def video_array_problems(
     rows unless `rows` is None (an unreadable index); returns (tracks checked, problems)."""
     problems: list[InputError] = []
     dims = {name: len(attrs[f"{name}_fields"]) for name in ("pedestrian", "context", "object", "spatial")}
+    groups = tuple(attrs["appearance_groups"])
     record = schema.video_record(video)
     try:
         group = handle["videos"][video]
@@ -181,9 +191,12 @@ def video_array_problems(
             digests = read_digests(node, path, record)
             labels = sorted(f"labels/{name}" for name in node["labels"])
             stored = sorted([*(name for name in node if name != "labels"), *labels])
-            _expect(problems, stored == sorted(digests) and set(schema.TRACK_ARRAYS) <= set(stored),
-                    f"arrays {stored} do not match their checksums {sorted(digests)}", path, record)
-            arrays = {name: read_checked(node, name, digests, path, record) for name in (*schema.TRACK_ARRAYS, *labels)}
+            expected = sorted([*schema.TRACK_ARRAYS, *groups, *labels])
+            _expect(problems, stored == sorted(digests) and stored == expected,
+                    f"arrays {stored} do not match their checksums {sorted(digests)} or the layout's {expected}",
+                    path, record)
+            names = (*schema.TRACK_ARRAYS, *groups, *labels)
+            arrays = {name: read_checked(node, name, digests, path, record) for name in names}
         except InputError as error:
             problems.append(error)
             continue
@@ -196,12 +209,18 @@ def video_array_problems(
             "object_offsets": (length + 1,), "object_features": (count, dims["object"]),
             "object_spatial": (count, dims["spatial"]), "object_class": (count,),
             **{name: (length,) for name in labels},
+            **{name: (length, len(schema.APPEARANCE_GROUPS[name])) for name in groups},
         }  # fmt: skip
         for name, shape in shapes.items():
             dtype = schema.TRACK_ARRAYS.get(name, np.int8)
             _expect(problems, arrays[name].shape == shape and arrays[name].dtype == dtype,
                     f"{name} is {arrays[name].dtype} {arrays[name].shape}, expected {np.dtype(dtype)} {shape}",
                     path, record)
+        for name in (name for name in groups if arrays[name].ndim == 2):
+            unknown = arrays[name] < 0
+            _expect(problems, bool(np.isin(arrays[name], (-1, 0, 1)).all())
+                    and bool(np.all(unknown.any(axis=1) == unknown.all(axis=1))),
+                    f"{name} holds values other than 1, 0 and -1, or a row partly unknown", path, record)
         frames, offsets = arrays["frames"], arrays["object_offsets"]
         _expect(problems, bool(np.all(np.diff(frames) > 0)), "frames are not increasing", path, record)
         _expect(problems, len(offsets) == length + 1 and offsets[0] == 0 and offsets[-1] == count

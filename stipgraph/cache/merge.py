@@ -18,7 +18,7 @@ from stipgraph.io import canonical_json
 SHARED_ATTRIBUTES = (
     "schema", "schema_version", "dataset", "mode", "encoder", "weights", "preprocessing", "spatial_fields",
     "pedestrian_fields", "context_fields", "object_fields", "object_classes", "config_json", "config_hash",
-    "stipgraph_version",
+    "stipgraph_version", "appearance_groups", "orientation_fields", "appearance_fields",
 )  # fmt: skip
 """Root attributes every shard of one extraction has in common (`config_hash` first of all)."""
 

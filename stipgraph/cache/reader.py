@@ -41,6 +41,8 @@ class TrackArrays:
     object_spatial: np.ndarray  # (M, 8) float32
     object_class: np.ndarray  # (M,) int16
     labels: dict[str, np.ndarray]  # name -> (L,) int8 targets; empty for non-behaviour tracks
+    orientation: np.ndarray | None = None  # (L, 4) int8 1/0/-1 unknown; None when the cache holds no groups
+    appearance: np.ndarray | None = None  # (L, 20) int8 1/0/-1 unknown; None when the cache holds no groups
 
 
 
@@ -125,6 +127,11 @@ class FeatureCache:
         return len(self.attrs["object_fields"])
 
     @property
+    def appearance_groups(self) -> tuple[str, ...]:
+        """The optional per-box input groups this cache holds (`orientation`, `appearance`), or none."""
+        return tuple(self.attrs["appearance_groups"])
+
+    @property
     def fps(self) -> float:
         return float(self.attrs["fps"])
 
@@ -206,7 +213,8 @@ class FeatureCache:
         group = self._track_group(video, track)
         record = video_record(video, track)
         digests = read_digests(group, self.path, record)
-        arrays = {name: read_checked(group, name, digests, self.path, record) for name in TRACK_ARRAYS}
+        names = (*TRACK_ARRAYS, *self.appearance_groups)
+        arrays = {name: read_checked(group, name, digests, self.path, record) for name in names}
         labels = {
             name.removeprefix("labels/"): read_checked(group, name, digests, self.path, record)
             for name in sorted(digests)
@@ -217,7 +225,7 @@ class FeatureCache:
     def track_nbytes(self, video: str, track: str) -> int:
         """Bytes of one track's arrays as stored (from HDF5 metadata; nothing is read or checked)."""
         group = self._track_group(video, track)
-        names = list(TRACK_ARRAYS) + [name for name in read_digests(group, self.path, video_record(video, track))
+        names = [*TRACK_ARRAYS, *self.appearance_groups] + [name for name in read_digests(group, self.path, video_record(video, track))
                                       if name.startswith("labels/")]
         try:
             return int(sum(group[name].size * group[name].dtype.itemsize for name in names if name in group))

@@ -14,7 +14,19 @@ import pyarrow as pa
 from stipgraph.io import canonical_json
 
 SCHEMA = "stipgraph-cache"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+
+ORIENTATION_FIELDS = ("pose_front", "pose_back", "pose_left", "pose_right")
+"""JAAD's four body-orientation flags, as the camera sees the pedestrian."""
+APPEARANCE_FIELDS = (
+    "clothes_below_knee", "clothes_upper_light", "clothes_upper_dark", "clothes_lower_light", "clothes_lower_dark",
+    "backpack", "bag_hand", "bag_elbow", "bag_shoulder", "bag_left_side", "bag_right_side", "cap", "hood",
+    "sunglasses", "umbrella", "phone", "baby", "object", "stroller_cart", "bicycle_motorcycle",
+)  # fmt: skip
+"""JAAD's other 20 per-box appearance flags (clothes, bags, accessories, what the pedestrian carries)."""
+APPEARANCE_GROUPS = {"orientation": ORIENTATION_FIELDS, "appearance": APPEARANCE_FIELDS}
+"""Optional per-box input groups of a track: dataset name -> its flag columns, values 1 / 0 / -1 (unknown)."""
+APPEARANCE_DTYPE = np.int8
 
 TRACK_ARRAYS = {
     "frames": np.int32,  # (L,)
@@ -68,6 +80,9 @@ JSON_ATTRIBUTES = (
     "config_json",
     "videos",
     "shard",
+    "appearance_groups",
+    "orientation_fields",
+    "appearance_fields",
 )
 """Root attributes stored as JSON text; `FeatureCache.attrs` holds them decoded."""
 HDF5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, AttributeError)

@@ -19,10 +19,14 @@ import pyarrow.parquet as pq
 
 from stipgraph.cache.h5file import create_h5, write_h5_image
 from stipgraph.cache.schema import (
+    APPEARANCE_DTYPE,
+    APPEARANCE_FIELDS,
+    APPEARANCE_GROUPS,
     ARRAY_DIGESTS,
     ATTRIBUTES_DIGEST,
     INDEX_SCHEMA,
     LABEL_DTYPE,
+    ORIENTATION_FIELDS,
     SCHEMA,
     SCHEMA_VERSION,
     TRACK_ARRAYS,
@@ -121,11 +125,11 @@ def parts_dir(out: Path) -> Path:
     return Path(f"{out}.parts")
 
 
-def open_parts(folder: Path, config_json: str) -> Path:
+def open_parts(folder: Path, config_json: str, groups: Sequence[str] = ()) -> Path:
     """Create the parts folder with its manifest, or check that an existing one matches.
 
-    A folder left by an interrupted run of the same configuration is resumed; one of another
-    configuration is refused, since mixing their parts would give a cache that lies.
+    A folder left by an interrupted run of the same configuration and appearance `groups` is
+    resumed; one of another is refused, since mixing their parts would give a cache that lies.
     """
     folder = Path(folder)
     digest = config_hash(config_json)
@@ -146,6 +150,13 @@ def open_parts(folder: Path, config_json: str) -> Path:
                     "options to resume it, or remove the folder to start over",
                     folder,
                 )
+            if manifest.get("appearance_groups", []) != list(groups):
+                raise InputError(
+                    f"holds parts of an unfinished extraction with appearance groups "
+                    f"{manifest.get('appearance_groups', [])}, this run has {list(groups)} (was the dataset's "
+                    "appearance folder added or removed?); remove the folder to start over",
+                    folder,
+                )
             for stale in folder.glob("*.tmp"):
                 stale.unlink()
             return folder
@@ -153,6 +164,7 @@ def open_parts(folder: Path, config_json: str) -> Path:
             raise InputError("holds part files but no manifest; remove the folder to start over", folder)
     folder.mkdir(parents=True, exist_ok=True)
     manifest = {
+        "appearance_groups": list(groups),
         "config": json.loads(config_json),
         "config_hash": digest,
         "schema": SCHEMA,
@@ -183,8 +195,9 @@ def _write_array(group: h5py.Group, name: str, values: np.ndarray, dtype: Any) -
     return array_digest(values)
 
 
-def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any], mode: FeatureMode) -> None:
-    """Refuse arrays whose shapes break the layout: an extractor bug, not bad input."""
+def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any], mode: FeatureMode,
+                        groups: Sequence[str] = ()) -> None:
+    """Refuse arrays whose shapes or values break the layout: an extractor bug, not bad input."""
     length = len(arrays["frames"])
     count = len(arrays["object_class"])
     expected = {
@@ -195,12 +208,17 @@ def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any],
         "object_features": (count, len(mode.object_fields)),
         "object_spatial": (count, len(SPATIAL_FIELDS)),
         "object_class": (count,),
+        **{group: (length, len(APPEARANCE_GROUPS[group])) for group in groups},
     }
     for name, shape in expected.items():
         if np.shape(arrays[name]) != shape:
             raise ValueError(f"{video_id}/{track_id}: {name} has shape {np.shape(arrays[name])}, expected {shape}")
     if arrays["object_offsets"][0] != 0 or arrays["object_offsets"][-1] != count:
         raise ValueError(f"{video_id}/{track_id}: object_offsets do not span the {count} objects")
+    for group in groups:
+        unknown = np.asarray(arrays[group]) < 0
+        if not np.isin(arrays[group], (-1, 0, 1)).all() or np.any(unknown.any(axis=1) != unknown.all(axis=1)):
+            raise ValueError(f"{video_id}/{track_id}: {group} holds values outside -1/0/1 or partly unknown rows")
     for name, values in arrays["labels"].items():
         if np.shape(values) != (length,):
             raise ValueError(f"{video_id}/{track_id}: label {name} has shape {np.shape(values)}, expected ({length},)")
@@ -221,9 +239,10 @@ class VideoPart:
 
 
 def write_video_part(folder: Path, video: VideoPart, features: Mapping[str, Any], mode: FeatureMode,
-                     digest: str) -> Path:
-    """Write one video's arrays, their digests and its index rows to its part file (built in memory, then
-    written under a temp name, fsynced and renamed); a failed write leaves no temp file behind."""
+                     digest: str, groups: Sequence[str] = ()) -> Path:
+    """Write one video's arrays (and each track's arrays of the appearance `groups`), their digests and
+    its index rows to its part file (built in memory, then written under a temp name, fsynced and
+    renamed); a failed write leaves no temp file behind."""
     video_id = _check_name(video.video_id, "video id")
     context = np.asarray(features["context"], dtype=np.float32)
     if context.shape != (video.n_frames, len(mode.context_fields)):
@@ -231,7 +250,7 @@ def write_video_part(folder: Path, video: VideoPart, features: Mapping[str, Any]
         raise ValueError(f"{video_id}: context has shape {context.shape}, expected {expected}")
     track_ids = [row["track"] for row in video.rows]
     for track_id in track_ids:
-        _check_track_arrays(video_id, track_id, features["tracks"][track_id], mode)
+        _check_track_arrays(video_id, track_id, features["tracks"][track_id], mode, groups)
         _check_name(track_id, "track id")
     final = part_path(folder, video_id)
 
@@ -250,6 +269,8 @@ def write_video_part(folder: Path, video: VideoPart, features: Mapping[str, Any]
             arrays = features["tracks"][track_id]
             node = tracks.create_group(track_id)
             digests = {name: _write_array(node, name, arrays[name], dtype) for name, dtype in TRACK_ARRAYS.items()}
+            for name in groups:
+                digests[name] = _write_array(node, name, arrays[name], APPEARANCE_DTYPE)
             labels = node.create_group("labels")
             for name in sorted(arrays["labels"]):
                 digests[f"labels/{name}"] = _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
@@ -288,10 +309,14 @@ def shard_info(shard: tuple[int, int], selection: Sequence[str]) -> dict[str, An
 
 
 def root_attributes(
-    mode: FeatureMode, dataset: str, config_json: str, fps: float, shard: Mapping[str, Any] | None = None
+    mode: FeatureMode, dataset: str, config_json: str, fps: float, shard: Mapping[str, Any] | None = None,
+    groups: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Root attributes of a cache but those `write_cache` derives (videos, counts, digests, complete)."""
     return {
+        "appearance_groups": canonical_json(list(groups)),
+        "appearance_fields": canonical_json(list(APPEARANCE_FIELDS)),
+        "orientation_fields": canonical_json(list(ORIENTATION_FIELDS)),
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "dataset": dataset,

@@ -8,12 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
+from stipgraph.datasets import jaad_appearance
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.datasets.records import BEHAVIOUR_NAMES, Track, Video
 from stipgraph.errors import InputError
 
 NAME = "jaad"
-ROOT_LAYOUT = "annotations/video_NNNN.xml (and annotations_attributes/, annotations_traffic/, annotations_vehicle/, split_ids/)"
+ROOT_LAYOUT = ("annotations/video_NNNN.xml (and annotations_attributes/, annotations_traffic/, annotations_vehicle/, "
+               "split_ids/; annotations_appearance/ optional)")
 """What a JAAD root holds, for the message about a folder that is not one."""
 
 MAX_FRAMES = 1_000_000
@@ -48,14 +50,25 @@ def _label(text: str) -> str:
 
 
 def annotation_path(root: Path, kind: str, video_id: str) -> Path:
-    """Path of one annotation file; kind is annotations|attributes|traffic|vehicle."""
+    """Path of one annotation file; kind is annotations|attributes|traffic|vehicle|appearance."""
     template = {
+        "appearance": "annotations_appearance/{video}_appearance.xml",
         "annotations": "annotations/{video}.xml",
         "attributes": "annotations_attributes/{video}_attributes.xml",
         "traffic": "annotations_traffic/{video}_traffic.xml",
         "vehicle": "annotations_vehicle/{video}_vehicle.xml",
     }[kind]
     return Path(root) / template.format(video=video_id)
+
+
+def appearance_groups(root: Path) -> tuple[str, ...]:
+    """The optional input groups a root gives the cache: both with `annotations_appearance/`, none without."""
+    return jaad_appearance.appearance_groups(root)
+
+
+def missing_appearance(root: Path, video_ids: list[str]) -> list[str]:
+    """The videos whose appearance file is missing from the root's `annotations_appearance/`."""
+    return jaad_appearance.missing_appearance(root, video_ids)
 
 
 def video_path(root: Path, video_id: str, camera: str | None = None) -> Path:
@@ -391,6 +404,7 @@ def read_video(root: Path, video_id: str) -> Video:
     for track in tracks:
         if track.kind == "beh":
             track.attributes = dict(attributes.get(track.track_id, {}))
+    jaad_appearance.attach_appearance(root, video_id, tracks, path)
     context, traffic_scene = _read_context(root, video_id, n_frames)
     scene.update(traffic_scene)
     return Video(

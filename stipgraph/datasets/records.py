@@ -28,6 +28,7 @@ class Track:
     old_id: str = ""
     behaviour: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (L,) int8
     attributes: dict[str, int | float | str] = field(default_factory=dict)  # per-track, encoded
+    appearance: dict[str, np.ndarray] = field(default_factory=dict)  # flag -> (L,) int8: 1, 0, -1 unknown
 
     @property
     def n_frames(self) -> int:

@@ -29,6 +29,7 @@ from stipgraph.cache.writer import (
 )
 from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
+from stipgraph.extract.appearance import group_arrays
 from stipgraph.extract.config import (
     FeaturesConfig,
     check_mode_options,
@@ -92,6 +93,24 @@ def video_part(video: Any) -> VideoPart:
                      rows=tuple(track_index_row(video.video_id, track) for track in video.tracks))
 
 
+def appearance_notes(reader: Any, root: Path, video_ids: list[str]) -> tuple[tuple[str, ...], list[str]]:
+    """The appearance groups a root gives the cache, and the lines that say what is unknown: a JAAD
+    root without `annotations_appearance/` (an older copy) gives none, a missing file in the folder
+    leaves that video's tracks unknown. Readers without appearance (PIE, STIP) give none, silently."""
+    if not hasattr(reader, "appearance_groups"):
+        return (), []
+    groups = tuple(reader.appearance_groups(root))
+    if not groups:
+        return (), [(f"note: {root} has no annotations_appearance/ folder: the cache holds no orientation or "
+                     "appearance groups (appearance_groups = [])")]
+    missing = reader.missing_appearance(root, video_ids)
+    if missing:
+        return groups, [(f"note: {len(missing)} of {len(video_ids)} videos have no file in "
+                         f"{Path(root) / 'annotations_appearance'} (the first: {missing[0]}): their tracks' "
+                         "orientation and appearance are unknown")]
+    return groups, []
+
+
 def _test_delay() -> None:
     value = os.environ.get(SLOW_VIDEO_ENV)
     if value:
@@ -135,9 +154,12 @@ def run_features(cfg: FeaturesConfig) -> Path:
         raise InputError("is not a folder, so the cache cannot be written in it", out.parent)
     with output_errors(out.parent):
         out.parent.mkdir(parents=True, exist_ok=True)
+    groups, notes = appearance_notes(reader, cfg.root, video_ids)
+    for line in notes:
+        tqdm.write(line, file=sys.stderr)
     with extraction_lock(lock_path(out)):
         with output_errors(parts_dir(out)):
-            folder = open_parts(parts_dir(out), content)
+            folder = open_parts(parts_dir(out), content, groups)
         progress = tqdm(
             video_ids, desc=f"features {cfg.dataset}", unit="video", disable=not cfg.progress, file=sys.stderr
         )
@@ -147,14 +169,16 @@ def run_features(cfg: FeaturesConfig) -> Path:
                 continue
             video = reader.read_video(cfg.root, video_id, **options)
             features = mode.extract_video(video)
+            for track in video.tracks:
+                features["tracks"][track.track_id].update(group_arrays(track, groups))
             with output_errors(part):
-                write_video_part(folder, video_part(video), features, mode, digest)
+                write_video_part(folder, video_part(video), features, mode, digest, groups)
             del video, features  # keep one video in memory, not two, while the next is read
             _test_delay()
         progress.close()
         fps = part_fps(folder, video_ids[0])  # the first video's stands for the dataset's
         info = None if shard is None else shard_info(shard, selection)
-        attributes = root_attributes(mode, cfg.dataset, content, fps, shard=info)
+        attributes = root_attributes(mode, cfg.dataset, content, fps, shard=info, groups=groups)
         with output_errors(out):
             path, clipped = assemble_cache(folder, out, video_ids, splits, attributes)
     if clipped:

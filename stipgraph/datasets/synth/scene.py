@@ -415,6 +415,24 @@ def simulate_scene(
     )
 
 
+def facing(agent: Agent) -> list[str]:
+    """Per frame, which way a pedestrian faces as the camera sees it: `right` or `left` while it walks
+    mostly along +x or -x, `front` while it walks towards the camera (-z), `back` away from it; a
+    standing one keeps its last, and one that has not walked yet faces the road (its curb's side)."""
+    position = np.asarray(agent.position, dtype=np.float64)
+    if len(position) < 2:
+        return ["left" if position[0, 0] > 0 else "right"] * len(position)
+    step = np.diff(position, axis=0)
+    step = np.concatenate([step, step[-1:]])  # the motion during each frame; the last frame keeps the one before
+    current = "left" if position[0, 0] > 0 else "right"
+    result = []
+    for dx, _, dz in step:
+        if abs(dx) + abs(dz) > 1e-9:
+            current = ("right" if dx > 0 else "left") if abs(dx) >= abs(dz) else ("front" if dz < 0 else "back")
+        result.append(current)
+    return result
+
+
 def _buildings(rng: np.random.Generator, zc: float) -> tuple[np.ndarray, np.ndarray]:
     rows, colors = [], []
     for side in (-1, 1):

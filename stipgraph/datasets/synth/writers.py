@@ -11,9 +11,10 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from stipgraph.cache.schema import APPEARANCE_FIELDS, ORIENTATION_FIELDS
 from stipgraph.datasets.manifest import load_manifest
 from stipgraph.datasets.synth.render import View, render_view
-from stipgraph.datasets.synth.scene import Agent, Scene
+from stipgraph.datasets.synth.scene import Agent, Scene, facing
 
 TIMESTAMP = "2020-01-01 00:00:00.000000+00:00"
 OCCLUSION_WORDS = ("none", "part", "full")
@@ -142,6 +143,38 @@ JAAD_LABELS = {
 }
 
 
+APPEARANCE_PROBABILITIES = {"clothes_below_knee": 0.2, "backpack": 0.2, "bag_hand": 0.1, "bag_shoulder": 0.15,
+                            "cap": 0.1, "hood": 0.05, "sunglasses": 0.1, "phone": 0.1, "umbrella": 0.03}
+"""Chance of each per-agent appearance flag that is not drawn from the agent's colours; others 0.02."""
+
+
+def _appearance_flags(agent: Agent, number: int) -> dict[str, str]:
+    """An agent's 20 appearance flags, fixed for the video: upper and lower clothes light or dark by
+    the brightness of the colours it is drawn in, the rest drawn once from a generator of its own
+    (seeded by the video number, the agent and its colours), so the scene's draws stay as they were."""
+    upper, lower = (float(np.mean(color)) for color in agent.colors[:2])
+    rng = np.random.default_rng([number, agent.agent_id, *(int(c) for color in agent.colors[:2] for c in color)])
+    flags = {name: int(rng.random() < APPEARANCE_PROBABILITIES.get(name, 0.02)) for name in APPEARANCE_FIELDS}
+    flags.update(clothes_upper_light=int(upper >= 128), clothes_upper_dark=int(upper < 128),
+                 clothes_lower_light=int(lower >= 128), clothes_lower_dark=int(lower < 128))
+    if flags["bag_hand"] or flags["bag_shoulder"]:
+        side = "bag_right_side" if rng.random() < 0.5 else "bag_left_side"
+        flags[side] = 1
+    return {name: str(value) for name, value in flags.items()}
+
+
+def _appearance_track(parent: ET.Element, track_id: str, label: str, old_id: str, agent: Agent, number: int,
+                      frames: list[int]) -> None:
+    """One `<track>` of an appearance file, every box's attributes in name order as JAAD writes them."""
+    track = ET.SubElement(parent, "track", {"id": track_id, "label": label, "old_id": old_id})
+    flags = _appearance_flags(agent, number)
+    pose = facing(agent)
+    for t in frames:
+        values = {**flags, **{name: str(int(name == f"pose_{pose[t]}")) for name in ORIENTATION_FIELDS},
+                  "frame": str(t)}
+        ET.SubElement(track, "box", {name: values[name] for name in sorted(values)})
+
+
 def write_jaad(root: Path, scenes: list[Scene], videos: bool = True) -> dict:
     """Write a JAAD 2.0 root; returns the per-video report (track counts, crossing frames)."""
     report: dict = {}
@@ -166,6 +199,7 @@ def _write_jaad_video(root: Path, video_id: str, number: int, scene: Scene, foot
     _meta(annotations, number, video_id, scene, JAAD_LABELS,
           {"time_of_day": "daytime", "weather": scene.weather, "location": "street"})
     attributes_root = ET.Element("ped_attributes")
+    appearance_root = ET.Element("pedestrian_appearance")
     counts = {"beh": 0, "ped": 0, "people": 0}
     stats = {"behaviour_frames": 0, "crossing_frames": 0, "crossing_tracks": 0, "tracks": {}}
     serial = 0
@@ -199,6 +233,10 @@ def _write_jaad_video(root: Path, video_id: str, number: int, scene: Scene, foot
             _attribute(box, "occlusion", OCCLUSION_WORDS[occlusion])
             if kind == "beh":
                 _attribute(box, "nod", "nodding" if agent.nodding[t] else "__undefined__")
+        if kind != "people":  # JAAD's appearance files leave group boxes out; a bystander's id there is
+            # not its main file's id (as in JAAD), so only (label, old_id) joins it
+            appearance_id = track_id if kind == "beh" else f"0_{number}_{900 + counts['ped']}"
+            _appearance_track(appearance_root, appearance_id, label, old_id, agent, number, frames)
         if kind != "beh":
             continue
         crossing_frames = [t for t in frames if agent.cross[t]]
@@ -219,6 +257,7 @@ def _write_jaad_video(root: Path, video_id: str, number: int, scene: Scene, foot
         })
     _write_xml(root / "annotations" / f"{video_id}.xml", annotations)
     _write_xml(root / "annotations_attributes" / f"{video_id}_attributes.xml", attributes_root)
+    _write_xml(root / "annotations_appearance" / f"{video_id}_appearance.xml", appearance_root)
 
     traffic = ET.Element("traffic_scene")
     ET.SubElement(traffic, "road_type").text = "street"
