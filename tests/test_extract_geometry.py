@@ -8,10 +8,12 @@ import math
 import numpy as np
 import pytest
 
+from stipgraph.cache.schema import APPEARANCE_GROUPS
 from stipgraph.datasets import jaad
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 from stipgraph.extract import geometry
+from stipgraph.extract.appearance import group_arrays
 from stipgraph.extract.config import FeaturesConfig
 from stipgraph.extract.geometry import (
     OBJECT_CLASSES,
@@ -250,6 +252,10 @@ def test_labels_attributes_and_kind_do_not_reach_features(real_videos):
         for name in FEATURE_ARRAYS:
             a, b = before["tracks"][track_id][name], after["tracks"][track_id][name]
             assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), f"{track_id} {name}"
+    assert all(track.appearance for track in video.tracks if track.kind != "people")
+    for track, other in zip(video.tracks, changed.tracks, strict=True):  # nor the appearance groups
+        for name, values in group_arrays(track, APPEARANCE_GROUPS).items():
+            assert values.tobytes() == group_arrays(other, APPEARANCE_GROUPS)[name].tobytes(), (track.track_id, name)
     labelled = [t.track_id for t in video.tracks if t.kind == "beh"]
     assert before["tracks"][labelled[0]]["labels"].keys() >= {"cross"}
     cross_before = before["tracks"][labelled[0]]["labels"]["cross"]

@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
+from stipgraph.cache.schema import APPEARANCE_GROUPS, video_digest
 from stipgraph.datasets.records import Track, Video
 from stipgraph.errors import InputError
 from stipgraph.extract import geometry
@@ -29,6 +30,7 @@ from stipgraph.extract.geometry import (
 )
 from stipgraph.extract.run import run_features
 from stipgraph.graphmodel.settings.options import train_config
+from stipgraph.io import canonical_json
 
 JAAD_SMALL_DIGEST = "df9619b178723b97320ce60218687dfcc7ea69615c39adf03b93ee6cba0be103"
 """SHA-256 of the geometry cache of `small_jaad_root` (its field lists, encoder and every video's
@@ -60,16 +62,38 @@ def make_track(track_id, frames, boxes, kind="ped", attributes=None) -> Track:
     )
 
 
+def _typed(value) -> list:
+    value = np.asarray(value)
+    return [value.dtype.str, value.tolist()]
+
+
+def schema2_video_digest(group: h5py.Group, video_id: str) -> str:
+    """The video digest as schema 2 wrote it, from a schema-3 video group: its track digests without
+    the appearance groups (`schema.video_digest` over what schema 2 stored)."""
+    tracks = {}
+    for track_id, node in group["tracks"].items():
+        digests = {k: v for k, v in json.loads(node.attrs["array_sha256"]).items() if k not in APPEARANCE_GROUPS}
+        tracks[track_id] = {"array_sha256": _typed(canonical_json(digests))}
+    attrs = {name: _typed(group.attrs[name]) for name in sorted(group.attrs) if name != "sha256"}
+    payload = {"attrs": attrs, "tracks": tracks, "video": video_id}
+    return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()
+
+
 def cache_digest(path: Path) -> str:
-    """The JAAD comparison digest of one cache: independent of its root folder and package version."""
+    """The JAAD comparison digest of one cache: independent of its root folder and package version, and
+    of the appearance groups schema 3 added (so it still proves every schema-2 array unchanged)."""
     with h5py.File(path, "r") as handle:
         keys = ("encoder", "pedestrian_fields", "object_fields", "context_fields", "object_classes", "spatial_fields")
         content = {key: str(handle.attrs[key]) for key in keys}
-        content["videos"] = {v: str(handle["videos"][v].attrs["sha256"]) for v in sorted(handle["videos"])}
+        content["videos"] = {v: schema2_video_digest(handle["videos"][v], v) for v in sorted(handle["videos"])}
     return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def test_jaad_geometry_cache_is_unchanged(tiny_cache):
+    with h5py.File(tiny_cache, "r") as handle:
+        assert json.loads(handle.attrs["appearance_groups"]) == list(APPEARANCE_GROUPS)
+        for video_id in handle["videos"]:
+            assert handle["videos"][video_id].attrs["sha256"] == video_digest(handle["videos"][video_id], video_id)
     assert cache_digest(tiny_cache) == JAAD_SMALL_DIGEST
 
 

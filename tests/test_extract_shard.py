@@ -60,7 +60,11 @@ def test_three_shards_merged_equal_the_unsharded_cache(runs, tmp_path):
     full, shards = runs
     merged = merge_caches([shards[2], shards[0], shards[1]], tmp_path / "merged.h5")
     assert merged == tmp_path / "merged.h5"
-    assert h5_contents(merged) == h5_contents(full)
+    contents = h5_contents(merged)
+    assert contents == h5_contents(full)
+    assert contents["/"]["appearance_groups"] == '["orientation","appearance"]'
+    carried = [name for name in contents if name.endswith(("/orientation", "/appearance"))]
+    assert len(carried) == 2 * sum(1 for name in contents if name.endswith("/frames")) > 0
     assert pq.read_table(index_path(merged)).equals(pq.read_table(index_path(full)))
     assert index_path(merged).read_bytes() == index_path(full).read_bytes()
     assert merged.read_bytes() == full.read_bytes()

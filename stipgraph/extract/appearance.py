@@ -3,7 +3,8 @@ issue 26: what a crop encoder would see, from the annotations alone)."""
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
