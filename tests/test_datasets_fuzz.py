@@ -62,7 +62,7 @@ def sandbox(jaad_root: Path, tmp_path_factory: pytest.TempPathFactory) -> oracle
 def targets(jaad_root: Path) -> Targets:
     found = []
     for video_id in VIDEOS:
-        for kind in ("annotations", "attributes", "traffic", "vehicle"):
+        for kind in ("annotations", "attributes", "traffic", "vehicle", "appearance"):
             relative = str(jaad.annotation_path(Path(), kind, video_id))
 
             def check(video: Video, video_id: str = video_id) -> list[str]:
@@ -106,7 +106,7 @@ def test_unmutated_files_parse(sandbox: oracles.Sandbox, targets: Targets) -> No
         assert outcome.status == "parsed", (target.relative, outcome.problems)
 
 
-@pytest.mark.parametrize("index", range(len(VIDEOS) * 4 + 1))
+@pytest.mark.parametrize("index", range(len(VIDEOS) * 5 + 1))
 def test_every_operator_on_every_file(sandbox: oracles.Sandbox, targets: Targets, index: int) -> None:
     target = targets[index]
     fmt = mutate.sniff(target.original)

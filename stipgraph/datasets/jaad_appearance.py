@@ -110,21 +110,21 @@ def _fast_tracks(data: bytes) -> list[tuple[str, str, str, np.ndarray, np.ndarra
         return None
     tracks = []
     position = head.end()
+    buffer = np.frombuffer(data, dtype=np.uint8)
     while True:
         track = _TRACK.match(data, position)
         if track is None:
             break
-        end = data.find(_TRACK_END, track.end())
+        begin, end = track.end(), data.find(_TRACK_END, track.end())
         if end < 0:
             return None
-        body = data[track.end():end]
-        frames = _BOX.findall(body)
+        frames = _BOX.findall(data, begin, end)
         lengths = np.fromiter(map(len, frames), dtype=np.int64, count=len(frames))
-        if len(frames) * _BOX_FIXED + int(lengths.sum()) != len(body):
+        if len(frames) * _BOX_FIXED + int(lengths.sum()) != end - begin:
             return None  # something between or inside the boxes the expression does not cover
-        starts = np.arange(len(frames), dtype=np.int64) * _BOX_FIXED + np.cumsum(lengths) - lengths
+        starts = begin + np.arange(len(frames), dtype=np.int64) * _BOX_FIXED + np.cumsum(lengths) - lengths
         where = starts[:, None] + _FLAG_OFFSETS[None, :] + lengths[:, None] * _FLAG_AFTER_FRAME[None, :]
-        flags = (np.frombuffer(body, dtype=np.uint8)[where] - ord("0")).astype(APPEARANCE_DTYPE)
+        flags = (buffer[where] - ord("0")).astype(APPEARANCE_DTYPE)
         numbers = np.fromiter(map(int, frames), dtype=np.int64, count=len(frames))
         keys = tuple(part.decode("utf-8", errors="strict") for part in track.groups())
         tracks.append((*keys, numbers, flags.reshape(-1, len(FLAGS))))
@@ -136,7 +136,7 @@ def _fast_tracks(data: bytes) -> list[tuple[str, str, str, np.ndarray, np.ndarra
 
 def _frame(value: str | None, path: Path, record: str) -> int:
     text = (value or "").strip()
-    if not text.isdigit() or len(text) > 9:
+    if not (text.isascii() and text.isdigit()) or len(text) > 9:
         raise InputError(f"frame is {_show(value)}, not a frame number", path, record)
     return int(text)
 
@@ -264,9 +264,9 @@ def join_appearance(tracks: Sequence[Track], appearance: Sequence[AppearanceTrac
         frames = np.asarray(track.frames, dtype=np.int64)
         position = np.minimum(np.searchsorted(entry.frames, frames), max(len(entry.frames) - 1, 0))
         known = entry.frames[position] == frames if len(entry.frames) else np.zeros(len(frames), dtype=bool)
-        values = np.full((len(frames), len(FLAGS)), -1, dtype=APPEARANCE_DTYPE)
-        values[known] = entry.flags[position[known]]
-        track.appearance = {name: values[:, column].copy() for column, name in enumerate(FLAGS)}
+        values = np.full((len(FLAGS), len(frames)), -1, dtype=APPEARANCE_DTYPE)  # one row per flag
+        values[:, known] = entry.flags[position[known]].T
+        track.appearance = dict(zip(FLAGS, values))
 
 
 def attach_appearance(root: Path, video_id: str, tracks: Sequence[Track], source: Path) -> None:

@@ -1,4 +1,5 @@
-"""Maps a dataset name to its reader module (each offers list_videos, read_splits, read_video)."""
+"""Maps a dataset name to its reader module (each offers list_videos, read_splits, read_video; JAAD also
+appearance_groups and missing_appearance, for the optional appearance groups of its cache)."""
 
 from __future__ import annotations
 

@@ -51,11 +51,11 @@ def _video_check(video_id: str, manifest: dict | None) -> Callable[[Any], list[s
 
 
 def jaad_targets(source: Path, videos: tuple[str, ...] = JAAD_VIDEOS) -> list[Target]:
-    """The four annotation files of each video in `videos`, and the default split files."""
+    """The five annotation files of each video in `videos`, and the default split files."""
     manifest = load_manifest("jaad")
     targets = []
     for video_id in videos:
-        for kind in ("annotations", "attributes", "traffic", "vehicle"):
+        for kind in ("annotations", "attributes", "traffic", "vehicle", "appearance"):
             relative = str(jaad.annotation_path(Path(), kind, video_id))
             targets.append(
                 Target(

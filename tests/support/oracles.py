@@ -14,6 +14,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from stipgraph.cache.schema import APPEARANCE_GROUPS
 from stipgraph.datasets.records import BEHAVIOUR_NAMES, OBJECT_KINDS, TRACK_KINDS
 from stipgraph.errors import InputError
 from support.nasty import FRAME_ATTRIBUTES
@@ -31,6 +32,24 @@ def _in_vocab(value: int, name: str, manifest: Mapping[str, Any] | None, unknown
         return True
     ignored = manifest.get("ignored_values", {}).get(name, {}).values()
     return 0 <= value < len(manifest["vocabularies"][name]) or value in ignored
+
+
+def _appearance_problems(track: Any, name: str, length: int) -> list[str]:
+    """A track's appearance: nothing, or the 24 flags as (L,) int8 of 1 / 0 / -1, each box known in all or none."""
+    appearance = getattr(track, "appearance", {})
+    if not appearance:
+        return []
+    if sorted(appearance) != sorted(APPEARANCE_GROUPS["orientation"] + APPEARANCE_GROUPS["appearance"]):
+        return [f"{name}: appearance flags {sorted(appearance)[:3]}... are not the 24 of the schema"]
+    values = [np.asarray(v) for v in appearance.values()]
+    if any(v.shape != (length,) or v.dtype != np.int8 for v in values):
+        return [f"{name}: an appearance flag is not ({length},) int8"]
+    stacked = np.stack(values, axis=1)
+    if not np.isin(stacked, (-1, 0, 1)).all():
+        return [f"{name}: appearance values other than 1, 0, -1"]
+    if np.any((stacked < 0).any(axis=1) != (stacked < 0).all(axis=1)):
+        return [f"{name}: a box partly unknown"]
+    return []
 
 
 def _track_problems(
@@ -70,6 +89,7 @@ def _track_problems(
             problems.append(f"{name}: behaviour {label} shape {values.shape} dtype {values.dtype}")
         elif not all(_in_vocab(int(v), label, manifest) for v in np.unique(values)):
             problems.append(f"{name}: behaviour {label} value out of range")
+    problems += _appearance_problems(track, name, length)
     for label, value in track.attributes.items():
         if isinstance(value, bool) or not isinstance(value, (int, float, str, np.integer, np.floating)):
             problems.append(f"{name}: attribute {label} has type {type(value).__name__}")
