@@ -7,8 +7,8 @@ CPU seconds (`time.process_time`) of each step of `run_features` with the appear
 without it (a symlinked copy of the root that lacks `annotations_appearance/`): reading the
 video (`read_video`), the geometry features (`extract_video`, the same either way, timed once),
 the group arrays (`group_arrays`) and writing the video's part file (`write_video_part`, with
-and without the two datasets per track). Joining the parts into `X.h5` is left out (it copies
-the groups with the rest). `extra_percent` = the added seconds over the seconds without them.
+and without the two datasets per track) and joining the parts into `X.h5` (`assemble_cache`).
+`extra_percent` = the added seconds over the seconds without them.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from stipgraph.cache.schema import APPEARANCE_GROUPS
-from stipgraph.cache.writer import open_parts, write_video_part
+from stipgraph.cache.writer import assemble_cache, open_parts, root_attributes, write_video_part
 from stipgraph.datasets import jaad
 from stipgraph.extract.appearance import group_arrays
 from stipgraph.extract.config import FeaturesConfig
@@ -51,7 +51,7 @@ def measure(root: Path, repeat: int) -> dict:
         videos = jaad.list_videos(root)
         for _ in range(repeat):
             totals = dict.fromkeys(("read_with", "read_without", "features", "groups", "write_with",
-                                    "write_without"), 0.0)
+                                    "write_without", "join_with", "join_without"), 0.0)
             parts_with = open_parts(Path(scratch) / "with.parts", "{}", groups)
             parts_without = open_parts(Path(scratch) / "without.parts", "{}")
             for video_id in videos:
@@ -75,11 +75,16 @@ def measure(root: Path, repeat: int) -> dict:
                 start = time.process_time()
                 write_video_part(parts_with, video_part(video), features, mode, "x", groups)
                 totals["write_with"] += time.process_time() - start
-            shutil.rmtree(parts_with)
-            shutil.rmtree(parts_without)
+            for side, folder, chosen in (("with", parts_with, groups), ("without", parts_without, ())):
+                attributes = {**root_attributes(mode, "jaad", "{}", 30.0, groups=chosen), "config_hash": "x"}
+                start = time.process_time()
+                assemble_cache(folder, Path(scratch) / f"{side}.h5", videos, {}, attributes)
+                totals[f"join_{side}"] += time.process_time() - start
+                shutil.rmtree(folder, ignore_errors=True)
             best = {key: min(value, best.get(key, value)) for key, value in totals.items()}
-    without = best["read_without"] + best["features"] + best["write_without"]
-    added = (best["read_with"] - best["read_without"]) + best["groups"] + (best["write_with"] - best["write_without"])
+    without = best["read_without"] + best["features"] + best["write_without"] + best["join_without"]
+    added = (best["read_with"] - best["read_without"]) + best["groups"] + (best["write_with"] - best["write_without"]) \
+        + (best["join_with"] - best["join_without"])
     return {"videos": len(videos), "repeat": repeat, "cpu_seconds": {k: round(v, 3) for k, v in best.items()},
             "without_groups_s": round(without, 3), "added_s": round(added, 3),
             "extra_percent": round(100.0 * added / without, 2)}

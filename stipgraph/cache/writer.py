@@ -195,6 +195,20 @@ def _write_array(group: h5py.Group, name: str, values: np.ndarray, dtype: Any) -
     return array_digest(values)
 
 
+def _write_flags(group: h5py.Group, name: str, values: np.ndarray) -> str:
+    """Write one appearance group array, contiguous and uncompressed, through h5py's low-level calls:
+    a few bytes a box, where the high-level call's cost per dataset would be most of the time (see
+    docs/cache.md); returns its `array_digest`."""
+    values = np.ascontiguousarray(values, dtype=APPEARANCE_DTYPE)
+    properties = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    properties.set_obj_track_times(False)
+    dataset = h5py.h5d.create(group.id, name.encode("utf-8"), h5py.h5t.py_create(values.dtype),
+                              h5py.h5s.create_simple(values.shape), dcpl=properties)
+    if values.size:
+        dataset.write(h5py.h5s.ALL, h5py.h5s.ALL, values)
+    return array_digest(values)
+
+
 def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any], mode: FeatureMode,
                         groups: Sequence[str] = ()) -> None:
     """Refuse arrays whose shapes or values break the layout: an extractor bug, not bad input."""
@@ -216,8 +230,9 @@ def _check_track_arrays(video_id: str, track_id: str, arrays: Mapping[str, Any],
     if arrays["object_offsets"][0] != 0 or arrays["object_offsets"][-1] != count:
         raise ValueError(f"{video_id}/{track_id}: object_offsets do not span the {count} objects")
     for group in groups:
-        unknown = np.asarray(arrays[group]) < 0
-        if not np.isin(arrays[group], (-1, 0, 1)).all() or np.any(unknown.any(axis=1) != unknown.all(axis=1)):
+        values = np.asarray(arrays[group])
+        unknown = values < 0
+        if values.size and (values.min() < -1 or values.max() > 1 or np.any(unknown.any(axis=1) != unknown.all(axis=1))):
             raise ValueError(f"{video_id}/{track_id}: {group} holds values outside -1/0/1 or partly unknown rows")
     for name, values in arrays["labels"].items():
         if np.shape(values) != (length,):
@@ -270,7 +285,7 @@ def write_video_part(folder: Path, video: VideoPart, features: Mapping[str, Any]
             node = tracks.create_group(track_id)
             digests = {name: _write_array(node, name, arrays[name], dtype) for name, dtype in TRACK_ARRAYS.items()}
             for name in groups:
-                digests[name] = _write_array(node, name, arrays[name], APPEARANCE_DTYPE)
+                digests[name] = _write_flags(node, name, arrays[name])
             labels = node.create_group("labels")
             for name in sorted(arrays["labels"]):
                 digests[f"labels/{name}"] = _write_array(labels, name, arrays["labels"][name], LABEL_DTYPE)
