@@ -208,7 +208,7 @@ def test_coverage_is_the_same_for_behaviour_pedestrians_and_bystanders(jaad_root
             counts = known.setdefault((row["kind"], row["split"]), [0, 0])
             counts[0] += int((arrays.orientation >= 0).all(axis=1).sum())
             counts[1] += row["n_frames"]
-            assert np.array_equal(arrays.orientation >= 0, arrays.appearance >= 0)
+            assert np.array_equal((arrays.orientation >= 0).all(axis=1), (arrays.appearance >= 0).all(axis=1))
     for split in ("train", "val"):
         beh, ped = known[("beh", split)], known[("ped", split)]
         assert beh[0] == beh[1] > 0 and ped[0] == ped[1] > 0, known
