@@ -74,7 +74,7 @@ def test_a_root_without_the_folder_gives_no_groups_and_says_so_first(synthetic_r
     root = tmp_path / "old_copy"
     shutil.copytree(synthetic_root, root, ignore=shutil.ignore_patterns("annotations_appearance"))
     out = extract(root, tmp_path / "old.h5")
-    first = capsys.readouterr().err.splitlines()[0]
+    first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith(f"note: {root} has no annotations_appearance/ folder") and "appearance_groups = []" in first
     with open_cache(out) as cache:
         assert cache.appearance_groups == ()
@@ -113,7 +113,7 @@ def test_a_missing_file_leaves_that_videos_tracks_unknown_said_once(synthetic_ro
     shutil.copytree(synthetic_root, root)
     (root / "annotations_appearance" / "video_0002_appearance.xml").unlink()
     out = extract(root, tmp_path / "partial.h5")
-    lines = [line for line in capsys.readouterr().err.splitlines() if "annotations_appearance" in line]
+    lines = [line for line in capsys.readouterr().out.splitlines() if "annotations_appearance" in line]
     assert lines == [(f"note: 1 of 3 videos have no file in {root / 'annotations_appearance'} (the first: "
                       "video_0002): their tracks' orientation and appearance are unknown")]
     with open_cache(out) as cache:
@@ -130,7 +130,7 @@ def test_pie_and_stip_caches_hold_no_groups(tmp_path: Path, capsys: pytest.Captu
         root = generate(dataset, tmp_path / dataset, videos=1, frames=20, write_videos=False)
         with open_cache(extract(root, tmp_path / f"{dataset}.h5", dataset=dataset)) as cache:
             assert cache.appearance_groups == ()
-    assert "annotations_appearance" not in capsys.readouterr().err
+    assert "annotations_appearance" not in str(capsys.readouterr())
 
 
 def test_resuming_with_the_folder_added_or_removed_is_refused(tmp_path: Path) -> None:

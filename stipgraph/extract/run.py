@@ -156,7 +156,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
         out.parent.mkdir(parents=True, exist_ok=True)
     groups, notes = appearance_notes(reader, cfg.root, video_ids)
     for line in notes:
-        tqdm.write(line, file=sys.stderr)
+        tqdm.write(line, file=sys.stdout)  # stdout: a failing run still ends in one line on stderr
     with extraction_lock(lock_path(out)):
         with output_errors(parts_dir(out)):
             folder = open_parts(parts_dir(out), content, groups)
