@@ -21,6 +21,8 @@ import numpy as np
 
 from stipgraph.cache.schema import APPEARANCE_DTYPE, APPEARANCE_FIELDS, APPEARANCE_GROUPS, ORIENTATION_FIELDS
 from stipgraph.datasets.manifest import load_manifest
+from stipgraph.datasets.parsing import label as _label
+from stipgraph.datasets.parsing import show as _show
 from stipgraph.datasets.records import Track
 from stipgraph.errors import InputError
 
@@ -90,16 +92,6 @@ def missing_appearance(root: Path, video_ids: Sequence[str]) -> list[str]:
     if not has_appearance(root):
         return []
     return [video_id for video_id in video_ids if not appearance_path(root, video_id).exists()]
-
-
-def _show(value: object, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _label(text: str) -> str:
-    """An identifier from the file as it goes into a record name: verbatim when short and printable."""
-    return text if text.isprintable() and len(text) <= 60 else _show(text)
 
 
 def _fast_tracks(data: bytes) -> list[tuple[str, str, str, np.ndarray, np.ndarray]] | None:
