@@ -380,3 +380,32 @@ def test_full_disk_for_the_lock_or_the_manifest_is_one_input_error(small_jaad_ro
     with pytest.raises(InputError, match="No space left on device") as error:
         run_features(cfg(small_jaad_root, out))
     assert str(lock_path(out)) in str(error.value)
+
+
+def test_a_finished_cache_of_another_configuration_is_kept_unless_overwrite(small_jaad_root, tmp_path, capsys):
+    out = tmp_path / "c.h5"
+    run_features(cfg(small_jaad_root, out))
+    before = (out.read_bytes(), index_path(out).read_bytes())
+    with pytest.raises(InputError, match=r"c\.h5: holds a finished cache of another configuration \(dataset jaad, "
+                                         r"mode geometry, encoder geometry-v1, videos 9, root .*\); pass "
+                                         r"--overwrite to replace it"):
+        run_features(cfg(small_jaad_root, out, max_objects=4))
+    assert (out.read_bytes(), index_path(out).read_bytes()) == before
+    assert not parts_dir(out).exists()
+    run_features(cfg(small_jaad_root, out))  # the same configuration: extracted again, as before
+    assert (out.read_bytes(), index_path(out).read_bytes()) == before
+    run_features(cfg(small_jaad_root, out, max_objects=4, overwrite=True))
+    with h5py.File(out, "r") as cache:
+        assert json.loads(cache.attrs["config_json"])["max_objects"] == 4
+
+
+def test_features_overwrite_from_the_command_line(small_jaad_root, tmp_path):
+    out = tmp_path / "c.h5"
+    command = [sys.executable, "-m", "stipgraph", "features", "--dataset", "jaad", "--root", str(small_jaad_root),
+               "--out", str(out), "--no-progress"]
+    subprocess.run(command, check=True, capture_output=True)
+    refused = subprocess.run([*command, "--max-objects", "3"], capture_output=True, text=True)
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1
+    assert "another configuration" in refused.stderr and "--overwrite" in refused.stderr
+    replaced = subprocess.run([*command, "--max-objects", "3", "--overwrite"], capture_output=True, text=True)
+    assert replaced.returncode == 0, replaced.stderr

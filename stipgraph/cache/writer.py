@@ -120,6 +120,34 @@ def check_cache_out(out: str | Path) -> Path:
     return out
 
 
+def refuse_other_finished_cache(out: Path, config_json: str) -> None:
+    """Refuse to replace a finished cache at `out` made with another configuration (one line saying what is
+    there and how to replace it); a missing file, an unfinished or unreadable one, or the same configuration
+    pass, so a rerun of the same command still resumes and finishes as before."""
+    out = Path(out)
+    if not out.is_file():
+        return
+    try:
+        with h5py.File(out, "r") as cache:
+            attrs = dict(cache.attrs)
+    except OSError:
+        return
+    found = attrs.get("config_hash")
+    if not is_true(attrs.get("complete")) or found is None or str(found) == config_hash(config_json):
+        return
+    try:
+        config = json.loads(str(attrs.get("config_json")))
+    except ValueError:
+        config = {}
+    what = ", ".join(f"{name} {value}" for name, value in (("dataset", attrs.get("dataset")),
+                                                             ("mode", attrs.get("mode")),
+                                                             ("encoder", attrs.get("encoder")),
+                                                             ("videos", attrs.get("n_videos")),
+                                                             ("root", config.get("root"))) if value is not None)
+    raise InputError(f"holds a finished cache of another configuration ({what}); pass --overwrite to replace "
+                     "it, or give another --out", out)
+
+
 def parts_dir(out: Path) -> Path:
     """`X.h5.parts/`: one finished part file per video while an extraction is unfinished."""
     return Path(f"{out}.parts")

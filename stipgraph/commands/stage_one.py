@@ -34,6 +34,8 @@ from stipgraph.extract.choices import MODES, SEGMENTERS
 @click.option("--shard", default=None, metavar="I/N",
               help="Extract only the I-th of N deterministic shares of the videos (join with merge-cache).")
 @click.option("--no-progress", is_flag=True, help="Hide the per-video progress bar.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace a finished cache of another configuration at --out (without: refused, one line).")
 @click.option("--encoder", default=None, metavar="imagenet|random|FILE",
               help="[visual] Frozen ResNet-18 weights: imagenet (torchvision IMAGENET1K_V1: from --weights or the "
                    "torch hub cache, downloaded there by torchvision when missing unless --offline), random (fixed "
@@ -73,6 +75,7 @@ def features(
     max_objects: int,
     shard: str | None,
     no_progress: bool,
+    overwrite: bool,
     **visual_options: Any,
 ) -> None:
     """Stage one: read a dataset and write the per-frame feature cache.
@@ -108,6 +111,7 @@ def features(
         split_type=split_type,
         max_objects=max_objects,
         progress=not no_progress,
+        overwrite=overwrite,
         shard=None if shard is None else parse_shard(shard),
         **{name: value for name, value in visual_options.items() if value is not None},
     )

@@ -30,8 +30,8 @@ STIP_OPTIONS = ("three_camera", "camera_views")
 
 @dataclass
 class FeaturesConfig:
-    """Options of one `stipgraph features` run; `out`, `progress`, `shard` and `offline` do not change
-    the content of a video, so they are not part of `config_json`."""
+    """Options of one `stipgraph features` run; `out`, `progress`, `shard`, `offline` and `overwrite` do not
+    change the content of a video, so they are not part of `config_json`."""
 
     dataset: str
     root: Path
@@ -43,6 +43,7 @@ class FeaturesConfig:
     progress: bool = True
     shard: tuple[int, int] | None = None  # (i, n), 1 <= i <= n: every n-th sorted video from the i-th
     offline: bool = False  # never download weights (STIPGRAPH_OFFLINE=1 does the same)
+    overwrite: bool = False  # replace a finished cache of another configuration at `out`
     # visual mode only (geometry mode refuses them changed from these defaults):
     encoder: str = "imagenet"  # 'imagenet', 'random' or the path of a `stipgraph pretrain` checkpoint
     weights: Path | None = None  # imagenet: the ResNet-18 weights file; None: the torch hub cache

@@ -23,6 +23,7 @@ from stipgraph.cache.writer import (
     part_fps,
     part_path,
     parts_dir,
+    refuse_other_finished_cache,
     root_attributes,
     shard_info,
     write_video_part,
@@ -158,6 +159,8 @@ def run_features(cfg: FeaturesConfig) -> Path:
     for line in notes:
         tqdm.write(line, file=sys.stdout)  # stdout: a failing run still ends in one line on stderr
     with extraction_lock(lock_path(out)):
+        if not cfg.overwrite:
+            refuse_other_finished_cache(out, content)
         with output_errors(parts_dir(out)):
             folder = open_parts(parts_dir(out), content, groups)
         progress = tqdm(
