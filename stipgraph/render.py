@@ -1,20 +1,24 @@
-"""A video (a dataset's, a JAAD-format clip, or a blank canvas) and a run -> an mp4 with forecast boxes drawn.
+"""A video (a dataset's, one's own clip with JAAD annotations or a tracker's output, or a blank canvas) and a
+run -> an mp4 with every pedestrian's forecast drawn so a person can read it.
 
-Each annotated pedestrian's box is coloured by its forecast crossing probability, with a small bar of
-its K-frame forecast; the mp4 has the source's frame count and size.
+Each pedestrian gets a box coloured by its crossing probability at the end of the horizon (green 0,
+yellow 0.5, red 1; thin while fewer than T frames of the track were seen, grey before the first
+forecast), a label with its track id and that probability in per cent, and beside the box a chart of
+the K-frame forecast with the ground truth where the annotations have it. Every frame carries its
+number and time, the scene context where known (traffic light, ego vehicle), a legend, other
+annotated objects, and a banner when there is no video. The mp4 has the source's frame count and size.
 
-The forecasts come from `OnlinePredictor` fed the annotated boxes frame by frame (geometry mode
-needs only them; visual mode also the decoded frames), so every box shows what the model would
-have said online at that frame. Colour: green (probability 0) through yellow to red (1), of the
-probability at the end of the horizon; a thin box while fewer than T frames of the track were
-seen; grey before the first forecast.
+The forecasts come from `OnlinePredictor` fed the boxes frame by frame (geometry mode needs only them;
+visual mode also the decoded frames), so every box shows what the model would have said online at
+that frame.
 """
-
 from __future__ import annotations
 
+import csv
+import io
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,53 +28,237 @@ import numpy as np
 from tqdm import tqdm
 
 from stipgraph.datasets import jaad
+from stipgraph.datasets.mot import read_mot_tracks
 from stipgraph.datasets.records import Video
 from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
 from stipgraph.extract.video import iter_frames, probe_video
+from stipgraph.io import write_bytes_atomic
 from stipgraph.online import FrameObject, OnlinePredictor, Pedestrian, Prediction
 
 BLANK_GREY = 48
 """Grey level of the blank canvas drawn when a dataset has no video."""
-BAR_HEIGHT = 14
-"""Pixels of the forecast bar drawn above each box."""
 GREY = (160, 160, 160)
+WHITE = (255, 255, 255)
+TRUTH = (80, 200, 255)
+"""Colour of the ground truth line in each forecast chart (light blue)."""
+OBJECT = (120, 170, 255)
+BANNER = (200, 30, 30)
+PANEL = (16, 16, 16)
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+Box = tuple[int, int, int, int]
+"""A drawn region, x1, y1, x2, y2 in pixels (inclusive)."""
 
 
 def probability_colour(probability: float) -> tuple[int, int, int]:
     """RGB of a crossing probability: green at 0, yellow at 0.5, red at 1."""
     p = float(np.clip(probability, 0.0, 1.0))
-    return (int(round(255 * min(1.0, 2 * p))), int(round(255 * min(1.0, 2 * (1 - p)))), 0)
+    return (round(255 * min(1.0, 2 * p)), round(255 * min(1.0, 2 * (1 - p))), 0)
 
 
-def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | None) -> None:
-    """Draw one pedestrian's box and forecast bar into `image` (H, W, 3) RGB uint8, in place."""
+@dataclass(frozen=True)
+class Style:
+    """Sizes of everything drawn, scaled to the frame: readable on 1920x1080 and still legible at 320x180."""
+
+    scale: float
+    thickness: int
+    chart: tuple[int, int]  # forecast chart width, height
+
+    @classmethod
+    def for_frame(cls, width: int, height: int) -> Style:
+        scale = max(0.35, min(width, height * 16 / 9) / 1920 * 1.1)
+        return cls(scale, max(1, round(scale * 2)), (max(48, int(160 * scale)), max(24, int(70 * scale))))
+
+
+def text_size(text: str, style: Style) -> tuple[int, int]:
+    """(width, height) of `text` in pixels, its background margin included."""
+    (width, height), baseline = cv2.getTextSize(text, FONT, style.scale, style.thickness)
+    pad = max(2, int(4 * style.scale))
+    return width + 2 * pad, height + baseline + 2 * pad
+
+
+def draw_label(image: np.ndarray, text: str, at: tuple[int, int], style: Style, colour=WHITE,
+               background=PANEL) -> Box:
+    """Text on a filled box whose top-left corner is `at` (moved inside the image); returns the box."""
     height, width = image.shape[:2]
-    x1, y1, x2, y2 = (int(round(v)) for v in np.clip(np.asarray(box, np.float64), 0, [width - 1, height - 1] * 2))
-    if forecast is None:
-        cv2.rectangle(image, (x1, y1), (x2, y2), GREY, 1)
-        return
-    probabilities = np.asarray(forecast.probabilities, dtype=np.float64)
-    cv2.rectangle(image, (x1, y1), (x2, y2), probability_colour(probabilities[-1]), 2 if forecast.complete else 1)
+    box_width, box_height = text_size(text, style)
+    left = int(min(max(at[0], 0), max(width - box_width, 0)))
+    top = int(min(max(at[1], 0), max(height - box_height, 0)))
+    pad = max(2, int(4 * style.scale))
+    cv2.rectangle(image, (left, top), (left + box_width - 1, top + box_height - 1), background, -1)
+    baseline = cv2.getTextSize(text, FONT, style.scale, style.thickness)[1]
+    cv2.putText(image, text, (left + pad, top + box_height - pad - baseline), FONT, style.scale, colour,
+                style.thickness, cv2.LINE_AA)
+    return left, top, left + box_width - 1, top + box_height - 1
+
+
+def draw_chart(image: np.ndarray, at: tuple[int, int], probabilities: np.ndarray, truth: np.ndarray | None,
+               style: Style) -> Box:
+    """The K-frame forecast as a line over a dark panel (probability 0 at the bottom, 1 at the top, a tick
+    at 0.5), each segment coloured by its probability; `truth` (K,) with NaN where unknown: the ground
+    truth (crossing 1, not 0) as a light-blue step line."""
+    height, width = image.shape[:2]
+    chart_width, chart_height = style.chart
+    left = int(min(max(at[0], 0), max(width - chart_width, 0)))
+    top = int(min(max(at[1], 0), max(height - chart_height, 0)))
+    right, bottom = left + chart_width - 1, top + chart_height - 1
+    patch = image[top:bottom + 1, left:right + 1]
+    patch[:] = (0.3 * patch + 0.7 * np.array(PANEL)).astype(np.uint8)  # see-through: boxes behind stay visible
+    cv2.rectangle(image, (left, top), (right, bottom), GREY, 1)
+    middle = (top + bottom) // 2
+    for x in range(left + 2, right - 1, 6):
+        cv2.line(image, (x, middle), (min(x + 2, right - 2), middle), GREY, 1)
     steps = len(probabilities)
-    bar_width = max(x2 - x1, min(2 * steps, width))
-    left = int(min(max(x1, 0), max(width - bar_width, 0)))
-    top = y1 - BAR_HEIGHT - 2 if y1 - BAR_HEIGHT - 2 >= 0 else min(y2 + 2, height - BAR_HEIGHT)
-    cv2.rectangle(image, (left, top), (left + bar_width - 1, top + BAR_HEIGHT - 1), (0, 0, 0), -1)
-    edges = np.linspace(0, bar_width, steps + 1).round().astype(int)
-    for step, probability in enumerate(probabilities):
-        filled = int(round(probability * (BAR_HEIGHT - 2)))
-        if filled and edges[step + 1] > edges[step]:
-            cv2.rectangle(image, (left + edges[step], top + BAR_HEIGHT - 1 - filled),
-                          (left + edges[step + 1] - 1, top + BAR_HEIGHT - 2), probability_colour(probability), -1)
+    xs = np.linspace(left + 2, right - 2, max(steps, 2))
+    inner = chart_height - 5
+
+    def y_of(value: float) -> int:
+        return round(bottom - 2 - float(np.clip(value, 0, 1)) * inner)
+
+    line = max(1, style.thickness)
+    if truth is not None:
+        for step in range(steps):
+            if np.isfinite(truth[step]):
+                x1 = round(xs[step])
+                x2 = round(xs[min(step + 1, steps - 1)]) if step + 1 < steps else right - 2
+                cv2.line(image, (x1, y_of(truth[step])), (x2, y_of(truth[step])), TRUTH, line)
+                if step + 1 < steps and np.isfinite(truth[step + 1]) and truth[step + 1] != truth[step]:
+                    cv2.line(image, (x2, y_of(truth[step])), (x2, y_of(truth[step + 1])), TRUTH, line)
+    if steps == 1:
+        y = y_of(probabilities[0])
+        cv2.line(image, (left + 2, y), (right - 2, y), probability_colour(probabilities[0]), line, cv2.LINE_AA)
+    for step in range(steps - 1):
+        colour = probability_colour((probabilities[step] + probabilities[step + 1]) / 2)
+        cv2.line(image, (round(xs[step]), y_of(probabilities[step])),
+                 (round(xs[step + 1]), y_of(probabilities[step + 1])), colour, line, cv2.LINE_AA)
+    return left, top, right, bottom
+
+
+def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | None, track_id: str | None = None,
+                  truth: np.ndarray | None = None, style: Style | None = None,
+                  parts: Sequence[str] = ("chart", "box")) -> dict[str, Box]:
+    """Draw one pedestrian into `image` (H, W, 3) RGB uint8, in place: its box coloured by the crossing
+    probability at the end of the horizon (grey before the first forecast, thin while fewer than T frames
+    were seen) with a label of its id and that probability (part `box`), and a chart of the K-frame
+    forecast beside the box with the ground truth where `truth` has it (part `chart`; `render` draws every
+    chart first, so boxes and ids stay on top). Returns the drawn regions by name."""
+    height, width = image.shape[:2]
+    style = style or Style.for_frame(width, height)
+    x1, y1, x2, y2 = (round(v) for v in np.clip(np.asarray(box, np.float64), 0, [width - 1, height - 1] * 2))
+    name = "?" if track_id is None else str(track_id)
+    regions: dict[str, Box] = {}
+    if forecast is None:
+        if "box" in parts:
+            cv2.rectangle(image, (x1, y1), (x2, y2), GREY, 1)
+            label = f"{name} (no forecast yet)"
+            regions["label"] = draw_label(image, label, (x1, y1 - text_size(label, style)[1]), style, GREY)
+        return regions
+    probabilities = np.asarray(forecast.probabilities, dtype=np.float64)
+    if "chart" in parts:
+        chart_width, chart_height = style.chart
+        chart_left = x2 + 3 if x2 + 3 + chart_width <= width else x1 - 3 - chart_width
+        if chart_left < 0:
+            chart_left, chart_top = x1, (y2 + 3 if y2 + 3 + chart_height <= height else y1 - chart_height - 3)
+        else:
+            chart_top = y1
+        regions["chart"] = draw_chart(image, (chart_left, chart_top), probabilities, truth, style)
+    if "box" in parts:
+        colour = probability_colour(probabilities[-1])
+        cv2.rectangle(image, (x1, y1), (x2, y2), colour, 2 * style.thickness if forecast.complete else 1)
+        label = f"{name} {100 * probabilities[-1]:.0f}%"
+        label_height = text_size(label, style)[1]
+        label_top = y1 - label_height if y1 - label_height >= 0 else y2 + 1
+        regions["label"] = draw_label(image, label, (x1, label_top), style, colour)
+    return regions
+
+
+def draw_legend(image: np.ndarray, horizon: int, obs_frames: int, truth: bool, style: Style) -> Box:
+    """The key, top right: the colour scale of the crossing probability and what boxes and lines mean."""
+    width = image.shape[1]
+    lines = [(f"crossing probability at +{horizon} frames", WHITE), ("", WHITE),
+             (f"line: forecast, next {horizon} frames", WHITE)]
+    if truth:
+        lines.append(("blue line: ground truth, high = crossing", TRUTH))
+    lines += [(f"thin box: under {obs_frames} frames seen", WHITE), ("grey box: no forecast yet", GREY)]
+    sizes = [text_size(text or "0%", style) for text, _ in lines]
+    panel_width = max(w for w, _ in sizes)
+    panel_height = sum(h for _, h in sizes)
+    left, top = max(width - panel_width - 4, 0), 4
+    cv2.rectangle(image, (left, top), (left + panel_width - 1, top + panel_height - 1), PANEL, -1)
+    y = top
+    for (text, colour), (_, line_height) in zip(lines, sizes):
+        if text:
+            draw_label(image, text, (left, y), style, colour)
+        else:  # the colour scale, 0% to 100%
+            low, high = draw_label(image, "0%", (left, y), style), text_size("100%", style)[0]
+            draw_label(image, "100%", (left + panel_width - high, y), style)
+            pad = max(2, int(4 * style.scale))
+            start, stop = low[2] + pad, left + panel_width - high - pad
+            for x in range(start, stop):
+                cv2.line(image, (x, y + pad), (x, y + line_height - pad),
+                         probability_colour((x - start) / max(stop - start - 1, 1)), 1)
+        y += line_height
+    return left, top, left + panel_width - 1, top + panel_height - 1
+
+
+def context_words(context: Mapping[str, float], spec: Any) -> str:
+    """The frame's scene context in words (`traffic light red, ego moving_slow, stop sign`), from the
+    dataset's context spec; what its `*_known` flags mark unknown is left out."""
+    if spec is None or not context:
+        return ""
+    known = {flag: bool(context.get(flag, 0)) for flag in spec.known_flags}
+    traffic_known = known.get("traffic_known", True)
+    vehicle_known = known.get("vehicle_known", True)
+    words = []
+    for name, vocabulary in spec.categorical:
+        if name not in context:
+            continue
+        if (name.startswith("vehicle") and not vehicle_known) or (not name.startswith("vehicle")
+                                                                  and not traffic_known):
+            continue
+        code = int(context[name])
+        if 0 <= code < len(vocabulary) and vocabulary[code] != "n/a":
+            words.append(f"{'ego' if name == 'vehicle_action' else name.replace('_', ' ')} {vocabulary[code]}")
+    if traffic_known:
+        words += [name.replace("_", " ") for name in spec.binary if context.get(name)]
+    words += [f"{name.replace('_', ' ')} {context[name]:g}" for name, _ in spec.scalar if name in context]
+    return ", ".join(words)
+
+
+def draw_frame_panels(image: np.ndarray, frame: int, count: int, fps: float, context: str, blank: bool,
+                      style: Style) -> dict[str, Box]:
+    """Frame number (top left), the banner of a blank canvas (top centre) and the scene context (bottom left)."""
+    height, width = image.shape[:2]
+    regions = {"frame": draw_label(image, f"frame {frame}/{count - 1}  {frame / fps:.1f} s", (4, 4), style)}
+    if blank:
+        banner = "NO VIDEO: boxes on a blank canvas"
+        banner_width = text_size(banner, style)[0]
+        regions["banner"] = draw_label(image, banner, ((width - banner_width) // 2, regions["frame"][3] + 4),
+                                       style, WHITE, BANNER)
+    text = f"context: {context}" if context else "context: unknown"
+    regions["context"] = draw_label(image, text, (4, height - text_size(text, style)[1] - 4), style)
+    return regions
+
+
+def draw_object(image: np.ndarray, kind: str, box: Sequence[float], style: Style) -> None:
+    """Another annotated object (vehicle, traffic light, ...): a thin box with its class."""
+    height, width = image.shape[:2]
+    x1, y1, x2, y2 = (round(v) for v in np.clip(np.asarray(box, np.float64), 0, [width - 1, height - 1] * 2))
+    cv2.rectangle(image, (x1, y1), (x2, y2), OBJECT, 1)
+    small = Style(style.scale * 0.8, 1, style.chart)
+    draw_label(image, kind.replace("_", " "), (x1, y2 + 1), small, OBJECT)
 
 
 @dataclass
 class Source:
-    """What `predict` renders: the annotations, and the clip they belong to (None: a blank canvas)."""
+    """What `predict` renders: the annotations, the clip they belong to (None: a blank canvas), the dataset
+    whose context vocabulary they use (None: no context, as a tracker's output) and what they lack."""
 
     video: Video
     clip: Path | None
+    dataset: str | None = "jaad"
+    missing: tuple[str, ...] = ()
 
 
 def dataset_source(dataset: str, root: Path, video_id: str) -> Source:
@@ -79,14 +267,31 @@ def dataset_source(dataset: str, root: Path, video_id: str) -> Source:
     if video_id not in reader.list_videos(root):
         raise InputError(f"no {dataset} annotations for video {video_id!r}", root)
     clip = Path(reader.video_path(root, video_id))
-    return Source(reader.read_video(root, video_id), clip if clip.is_file() else None)
+    return Source(reader.read_video(root, video_id), clip if clip.is_file() else None, dataset)
 
 
 def clip_source(annotations: Path, clip: Path | None) -> Source:
     """One's own clip and its annotation file in the JAAD format."""
     if clip is not None and not Path(clip).is_file():
         raise InputError("video file not found", clip)
-    return Source(jaad.read_annotation_file(annotations), None if clip is None else Path(clip))
+    return Source(jaad.read_annotation_file(annotations), None if clip is None else Path(clip), "jaad")
+
+
+def tracks_source(tracks: Path, clip: Path, classes: str | None = None) -> Source:
+    """Any clip and a multi-object tracker's output for it in the MOTChallenge format (`datasets.mot`):
+    the frame context and the scene are unknown, and so are other objects unless `classes` reads them."""
+    if not Path(clip).is_file():
+        raise InputError("video file not found", clip)
+    info = probe_video(clip)
+    if info.n_frames <= 0 or info.width <= 0 or info.height <= 0:
+        raise InputError("OpenCV reads no frames from this video", clip)
+    video = read_mot_tracks(tracks, info.n_frames, info.width, info.height, info.fps if info.fps > 0 else 30.0,
+                            classes=classes)
+    missing = ["frame context (traffic light, signs, ego vehicle)", "scene (road type)"]
+    if classes is None:
+        missing.insert(0, "other objects (vehicles, traffic lights, signs: give --track-classes for a tracker "
+                          "that writes a class column)")
+    return Source(video, Path(clip), None, tuple(missing))
 
 
 def frame_objects(video: Video) -> dict[int, tuple[list[Pedestrian], list[FrameObject], list[bool]]]:
@@ -107,6 +312,26 @@ def frame_objects(video: Video) -> dict[int, tuple[list[Pedestrian], list[FrameO
     return by_frame
 
 
+def crossing_truth(video: Video) -> dict[str, dict[int, int]]:
+    """Track id -> frame -> its `cross` label, for the tracks that have one (drawn beside the forecast as the
+    ground truth; a label is a target, so it never reaches the model)."""
+    truth = {}
+    for track in video.tracks:
+        cross = track.behaviour.get("cross")
+        if cross is not None and len(cross):
+            truth[track.track_id] = dict(zip(np.asarray(track.frames).tolist(), np.asarray(cross).tolist()))
+    return truth
+
+
+def future_truth(labels: Mapping[int, int] | None, frame: int, horizon: int) -> np.ndarray | None:
+    """The labels of frames frame+1 .. frame+horizon (NaN where the track has none); None without labels."""
+    if not labels:
+        return None
+    values = np.array([labels.get(frame + step, np.nan) for step in range(1, horizon + 1)], np.float64)
+    values[values < 0] = np.nan
+    return values if np.isfinite(values).any() else None
+
+
 def _frames(source: Source) -> tuple[Iterator[tuple[int, np.ndarray | None]], int, float]:
     """(frame index, RGB or None for a blank canvas) of every frame, their count and the frame rate."""
     video = source.video
@@ -122,9 +347,18 @@ def _frames(source: Source) -> tuple[Iterator[tuple[int, np.ndarray | None]], in
     return iter_frames(source.clip, range(count), expected_size=(video.width, video.height)), count, fps
 
 
+def _context_spec(dataset: str | None) -> Any:
+    if dataset is None:
+        return None
+    from stipgraph.extract.geometry import context_spec
+
+    return context_spec(dataset)
+
+
 def render(source: Source, checkpoint: Path, out: Path, progress: bool = True,
-           options: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Write the forecast video of `source` to `out` (an .mp4); `options` go to `OnlinePredictor.load`."""
+           options: Mapping[str, Any] | None = None, csv_out: Path | None = None) -> dict[str, Any]:
+    """Write the forecast video of `source` to `out` (an .mp4), and with `csv_out` every forecast as a CSV
+    row (frame, track, box, complete, p_1 .. p_K); `options` go to `OnlinePredictor.load`."""
     out = Path(out)
     if out.suffix.lower() != ".mp4":
         raise InputError("the output must be an .mp4 file", out)
@@ -137,8 +371,11 @@ def render(source: Source, checkpoint: Path, out: Path, progress: bool = True,
                          checkpoint)
     frames, count, fps = _frames(source)
     by_frame = frame_objects(video)
+    truth = crossing_truth(video)
+    spec = _context_spec(source.dataset)
+    style = Style.for_frame(video.width, video.height)
     out.parent.mkdir(parents=True, exist_ok=True)
-    drawn = 0
+    drawn, rows = 0, []
     temporary = out.with_name(f".{out.stem}.partial.mp4")  # OpenCV picks the container by the suffix
     try:
         writer = cv2.VideoWriter(str(temporary), cv2.VideoWriter_fourcc(*"mp4v"), fps, (video.width, video.height))
@@ -152,15 +389,43 @@ def render(source: Source, checkpoint: Path, out: Path, progress: bool = True,
                 forecasts = predictor.update(index, pedestrians, objects, context, rgb if visual else None) \
                     if index < video.n_frames else {}
                 image = np.full((video.height, video.width, 3), BLANK_GREY, np.uint8) if rgb is None else rgb.copy()
-                for pedestrian, on_view in zip(pedestrians, own):
-                    if on_view:
-                        draw_forecast(image, np.asarray(pedestrian.box), forecasts.get(pedestrian.track_id))
-                        drawn += 1
+                for obj in objects:
+                    if obj.x_offset == 0:
+                        draw_object(image, obj.kind, obj.box, style)
+                for pedestrian in pedestrians:
+                    forecast = forecasts.get(pedestrian.track_id)
+                    if forecast is not None:
+                        rows.append((index, pedestrian.track_id, *np.asarray(pedestrian.box, float).tolist(),
+                                     int(forecast.complete), *np.asarray(forecast.probabilities).tolist()))
+                shown = [pedestrian for pedestrian, on_view in zip(pedestrians, own) if on_view]
+                for part in ("chart", "box"):  # every chart first: boxes and ids stay on top
+                    for pedestrian in shown:
+                        labels = future_truth(truth.get(pedestrian.track_id), index, predictor.horizon)
+                        draw_forecast(image, np.asarray(pedestrian.box), forecasts.get(pedestrian.track_id),
+                                      pedestrian.track_id, labels, style, parts=(part,))
+                drawn += len(shown)
+                draw_frame_panels(image, index, count, fps, context_words(context, spec), source.clip is None, style)
+                draw_legend(image, predictor.horizon, predictor.obs_frames, bool(truth), style)
                 writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         finally:
             writer.release()
+        if csv_out is not None:
+            write_forecast_csv(csv_out, rows, predictor.horizon)
         os.replace(temporary, out)
     finally:
         temporary.unlink(missing_ok=True)
     return {"out": out, "frames": count, "width": video.width, "height": video.height, "fps": fps,
-            "boxes": drawn, "recurrent": predictor.recurrent, "blank": source.clip is None}
+            "boxes": drawn, "recurrent": predictor.recurrent, "blank": source.clip is None,
+            "forecasts": len(rows), "csv": csv_out}
+
+
+def write_forecast_csv(path: Path, rows: Sequence[tuple], horizon: int) -> None:
+    """Every forecast, one row per frame and track: frame, track, x1, y1, x2, y2, complete, p_1 .. p_K."""
+    header = ["frame", "track", "x1", "y1", "x2", "y2", "complete", *(f"p_{step}" for step in range(1, horizon + 1))]
+    buffer = io.StringIO()
+    table = csv.writer(buffer, lineterminator="\n")
+    table.writerow(header)
+    for frame, track, *values in rows:
+        box, complete, probabilities = values[:4], values[4], values[5:]
+        table.writerow([frame, track, *(f"{v:.1f}" for v in box), complete, *(f"{p:.6f}" for p in probabilities)])
+    write_bytes_atomic(Path(path), buffer.getvalue().encode("utf-8"))
