@@ -404,8 +404,9 @@ def test_features_overwrite_from_the_command_line(small_jaad_root, tmp_path):
     command = [sys.executable, "-m", "stipgraph", "features", "--dataset", "jaad", "--root", str(small_jaad_root),
                "--out", str(out), "--no-progress"]
     subprocess.run(command, check=True, capture_output=True)
-    refused = subprocess.run([*command, "--max-objects", "3"], capture_output=True, text=True)
+    refused = subprocess.run([*command, "--max-objects", "3"], capture_output=True, text=True, check=False)
     assert refused.returncode == 2 and refused.stderr.count("\n") == 1
     assert "another configuration" in refused.stderr and "--overwrite" in refused.stderr
-    replaced = subprocess.run([*command, "--max-objects", "3", "--overwrite"], capture_output=True, text=True)
+    replaced = subprocess.run([*command, "--max-objects", "3", "--overwrite"], capture_output=True, text=True,
+                              check=False)
     assert replaced.returncode == 0, replaced.stderr

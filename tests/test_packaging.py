@@ -87,3 +87,28 @@ def test_the_wheel_carries_the_version_the_package_reports(wheel):
     (metadata,) = [name for name in zipfile.ZipFile(wheel).namelist() if name.endswith(".dist-info/METADATA")]
     lines = zipfile.ZipFile(wheel).read(metadata).decode("utf-8").splitlines()
     assert f"Version: {__version__}" in lines
+
+
+IMPORT_CHECK = """
+import stipgraph
+from stipgraph import OnlinePredictor, __version__
+from stipgraph.datasets.manifest import load_manifest
+print(stipgraph.__file__, OnlinePredictor.__module__, load_manifest("jaad")["name"])
+"""
+
+
+@pytest.mark.parametrize("where", ["parent", "inside", "elsewhere"])
+def test_the_package_imports_from_the_clones_parent_folder_too(tmp_path, where):
+    """Run from the folder that holds a clone named stipgraph/, that folder comes first on sys.path and would
+    shadow the package as an empty namespace package; the clone's root __init__.py loads the real one."""
+    parent = tmp_path / "parent"
+    parent.mkdir()
+    (parent / "stipgraph").symlink_to(REPOSITORY, target_is_directory=True)
+    (tmp_path / "elsewhere").mkdir()
+    cwd = {"parent": parent, "inside": parent / "stipgraph", "elsewhere": tmp_path / "elsewhere"}[where]
+    result = subprocess.run([sys.executable, "-c", IMPORT_CHECK], cwd=cwd, capture_output=True, text=True,
+                            check=False)
+    assert result.returncode == 0, result.stderr
+    package, module, manifest = result.stdout.split()
+    assert Path(package).resolve() == REPOSITORY / "stipgraph" / "__init__.py"
+    assert (module, manifest) == ("stipgraph.online.predictor", "jaad")

@@ -332,8 +332,10 @@ def ensemble(cache: Path, checkpoints: tuple[Path, ...], split: str, horizon: in
 def demo(out: Path, epochs: int | None) -> None:
     """Run the whole pipeline on the bundled JAAD annotations (default train and val videos)."""
     check_outputs(folders=[out])
-    from stipgraph.demo import run_demo
+    from stipgraph.demo import next_steps, run_demo
 
-    for title, result in run_demo(out, epochs=epochs):
+    result = run_demo(out, epochs=epochs, say=click.echo)
+    for title, metrics in result.results:
         click.echo(title)
-        click.echo(format_metrics(result))
+        click.echo(format_metrics(metrics))
+    click.echo("\n".join(next_steps(result)))
