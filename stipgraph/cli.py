@@ -24,6 +24,12 @@ def one_line(error: click.UsageError) -> click.UsageError:
     if isinstance(error, (click.exceptions.NoArgsIsHelpError, OneLineUsageError)):
         return error
     message = " ".join(error.format_message().split()).removesuffix(".")
+    param = getattr(error, "param", None)
+    if isinstance(getattr(param, "type", None), click.IntRange) and "is not a valid integer range" in message:
+        bounds = param.type
+        wanted = ("a whole number" + (f" >= {bounds.min}" if bounds.min is not None else "")
+                  + (f" and <= {bounds.max}" if bounds.max is not None else ""))
+        message = message.replace("is not a valid integer range", f"is not {wanted}")
     where = f" (see '{error.ctx.command_path} --help')" if error.ctx is not None else ""
     return OneLineUsageError(message + where, ctx=error.ctx)
 

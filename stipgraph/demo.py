@@ -42,15 +42,16 @@ def _shown(path: Path) -> str:
 
 
 def _demo_video(root: Path) -> str:
-    """The val video the suggested `predict` renders: the first (sorted) with a pedestrian that crosses."""
+    """The val video the suggested `predict` renders: the shortest with a pedestrian that crosses (quick to
+    render; ties to the fewest tracks, then the id)."""
     from stipgraph.datasets import jaad
 
-    videos = sorted((root / "split_ids" / "default" / "val.txt").read_text().split())
-    for video_id in videos:
-        if any(int(max(track.behaviour.get("cross", [0]), default=0)) == 1
-               for track in jaad.read_video(root, video_id).tracks):
-            return video_id
-    return videos[0]
+    found = []
+    for video_id in (root / "split_ids" / "default" / "val.txt").read_text().split():
+        video = jaad.read_video(root, video_id)
+        crosses = any(int(max(track.behaviour.get("cross", [0]), default=0)) == 1 for track in video.tracks)
+        found.append((not crosses, video.n_frames, len(video.tracks), video_id))
+    return min(found)[-1]
 
 
 def run_demo(out: Path, epochs: int | None = None, say: Callable[[str], None] = print) -> DemoResult:

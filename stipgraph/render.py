@@ -137,12 +137,13 @@ def draw_chart(image: np.ndarray, at: tuple[int, int], probabilities: np.ndarray
 
 def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | None, track_id: str | None = None,
                   truth: np.ndarray | None = None, style: Style | None = None,
-                  parts: Sequence[str] = ("chart", "box")) -> dict[str, Box]:
+                  parts: Sequence[str] = ("chart", "box"), taken: list[Box] | None = None) -> dict[str, Box]:
     """Draw one pedestrian into `image` (H, W, 3) RGB uint8, in place: its box coloured by the crossing
     probability at the end of the horizon (grey before the first forecast, thin while fewer than T frames
     were seen) with a label of its id and that probability (part `box`), and a chart of the K-frame
     forecast beside the box with the ground truth where `truth` has it (part `chart`; `render` draws every
-    chart first, so boxes and ids stay on top). Returns the drawn regions by name."""
+    chart first, so boxes and ids stay on top). Labels and charts avoid the regions in `taken` where they
+    can, and are added to it. Returns the drawn regions by name."""
     height, width = image.shape[:2]
     style = style or Style.for_frame(width, height)
     x1, y1, x2, y2 = (round(v) for v in np.clip(np.asarray(box, np.float64), 0, [width - 1, height - 1] * 2))
@@ -157,20 +158,29 @@ def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | Non
     probabilities = np.asarray(forecast.probabilities, dtype=np.float64)
     if "chart" in parts:
         chart_width, chart_height = style.chart
-        chart_left = x2 + 3 if x2 + 3 + chart_width <= width else x1 - 3 - chart_width
-        if chart_left < 0:
-            chart_left, chart_top = x1, (y2 + 3 if y2 + 3 + chart_height <= height else y1 - chart_height - 3)
-        else:
-            chart_top = y1
-        regions["chart"] = draw_chart(image, (chart_left, chart_top), probabilities, truth, style)
+        places = [(x2 + 3, y1), (x1 - 3 - chart_width, y1), (x1, y2 + 3), (x1, y1 - chart_height - 3)]
+        inside = [(x, y) for x, y in places if 0 <= x and x + chart_width <= width and 0 <= y
+                  and y + chart_height <= height] or places[:1]
+        at = next((place for place in inside if not _overlaps(place, style.chart, taken)), inside[0])
+        regions["chart"] = draw_chart(image, at, probabilities, truth, style)
     if "box" in parts:
         colour = probability_colour(probabilities[-1])
         cv2.rectangle(image, (x1, y1), (x2, y2), colour, 2 * style.thickness if forecast.complete else 1)
         label = f"{name} {100 * probabilities[-1]:.0f}%"
-        label_height = text_size(label, style)[1]
-        label_top = y1 - label_height if y1 - label_height >= 0 else y2 + 1
-        regions["label"] = draw_label(image, label, (x1, label_top), style, colour)
+        size = text_size(label, style)
+        tops = [y1 - size[1] - step * size[1] for step in range(4) if y1 - size[1] - step * size[1] >= 0] or [y2 + 1]
+        top = next((y for y in tops if not _overlaps((x1, y), size, taken)), tops[0])
+        regions["label"] = draw_label(image, label, (x1, top), style, colour)
+    if taken is not None:
+        taken.extend(regions.values())
     return regions
+
+
+def _overlaps(at: tuple[int, int], size: tuple[int, int], taken: list[Box] | None) -> bool:
+    """Whether a region of `size` at `at` overlaps one already drawn (crowds: labels and charts step aside)."""
+    left, top = at
+    right, bottom = left + size[0] - 1, top + size[1] - 1
+    return any(left <= x2 and x1 <= right and top <= y2 and y1 <= bottom for x1, y1, x2, y2 in taken or ())
 
 
 def draw_legend(image: np.ndarray, horizon: int, obs_frames: int, truth: bool, style: Style) -> Box:
@@ -398,11 +408,12 @@ def render(source: Source, checkpoint: Path, out: Path, progress: bool = True,
                         rows.append((index, pedestrian.track_id, *np.asarray(pedestrian.box, float).tolist(),
                                      int(forecast.complete), *np.asarray(forecast.probabilities).tolist()))
                 shown = [pedestrian for pedestrian, on_view in zip(pedestrians, own) if on_view]
+                taken: list[Box] = []
                 for part in ("chart", "box"):  # every chart first: boxes and ids stay on top
                     for pedestrian in shown:
                         labels = future_truth(truth.get(pedestrian.track_id), index, predictor.horizon)
                         draw_forecast(image, np.asarray(pedestrian.box), forecasts.get(pedestrian.track_id),
-                                      pedestrian.track_id, labels, style, parts=(part,))
+                                      pedestrian.track_id, labels, style, parts=(part,), taken=taken)
                 drawn += len(shown)
                 draw_frame_panels(image, index, count, fps, context_words(context, spec), source.clip is None, style)
                 draw_legend(image, predictor.horizon, predictor.obs_frames, bool(truth), style)

@@ -410,3 +410,16 @@ def test_features_overwrite_from_the_command_line(small_jaad_root, tmp_path):
     replaced = subprocess.run([*command, "--max-objects", "3", "--overwrite"], capture_output=True, text=True,
                               check=False)
     assert replaced.returncode == 0, replaced.stderr
+
+
+def test_visual_mode_without_clips_says_so_before_loading_weights(small_jaad_root, tmp_path, monkeypatch):
+    from stipgraph.extract import visual
+
+    def no_weights(*args, **kwargs):
+        raise AssertionError("the encoder weights were asked for")
+
+    monkeypatch.setattr(visual, "feature_mode", no_weights)
+    with pytest.raises(InputError, match=r"--mode visual decodes the videos, and none of the 9 clips is here "
+                                         r"\(e\.g\. .*video_\d+\.mp4\); use --mode geometry .* stipgraph synth"):
+        run_features(cfg(small_jaad_root, tmp_path / "v.h5", mode="visual"))
+    assert not list(tmp_path.iterdir())

@@ -259,7 +259,7 @@ def test_a_classical_run_folder_holds_no_code(tiny_cache, tmp_path: Path):
     skops.io.dump(payload, run / "model.skops")
     with pytest.raises(InputError, match="types a classical run never has"):
         rundir.load_run(run)
-    with pytest.raises(InputError, match="config.json: missing"):
+    with pytest.raises(InputError, match="nowhere: no such run folder; give the folder `stipgraph train --out` wrote"):
         rundir.load_run(tmp_path / "nowhere")
 
 

@@ -57,7 +57,7 @@ def test_refuses_a_longer_horizon(run_dir, tiny_cache):
 def test_refuses_unknown_or_empty_split(run_dir, tiny_cache):
     with pytest.raises(InputError, match="unknown split"):
         evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, split="dev"))
-    with pytest.raises(InputError, match="no paper windows"):
+    with pytest.raises(InputError, match=r"has no videos in split 'test' \(it has train, val.*\); give --split val"):
         evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=run_dir, split="test"))
 
 
@@ -94,6 +94,8 @@ def test_refuses_disagreeing_run_files(run_dir, tiny_cache, tmp_path):
 def test_refuses_a_missing_or_broken_run(tiny_cache, tmp_path, run_dir):
     with pytest.raises(InputError, match="config.json"):
         evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=tmp_path))
+    with pytest.raises(InputError, match="nowhere: no such run folder"):
+        evaluate.run(EvalConfig(cache=tiny_cache, checkpoint=tmp_path / "nowhere"))
     copy = tmp_path / "broken"
     shutil.copytree(run_dir, copy)
     (copy / "model.pt").write_bytes(b"not a checkpoint")

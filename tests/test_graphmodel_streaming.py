@@ -110,19 +110,23 @@ def test_cli_set_overrides_reach_the_run_config(tiny_cache, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--set", "no_such_field=1"], "expected NAME=VALUE"),
+    (["--set", "no_such_field=1"], "--model graph has no setting 'no_such_field'; docs/training.md"),
+    (["--set", "hiden_size=8"], "has no setting 'hiden_size'; did you mean hidden_size?"),
+    (["--set", "dropout"], "expected NAME=VALUE, e.g. --set dropout=0.3"),
+    (["--epochs", "2.5"], "Invalid value for '--epochs': '2.5' is not a whole number >= 1"),
     (["--set", "temporal=maybe"], "expected true or false"),
     (["--set", "hidden_size=big"], "hidden_size=big"),
-    (["--set", "out=elsewhere"], "expected NAME=VALUE"),
+    (["--set", "out=elsewhere"], "has no setting 'out'"),
     (["--graph-layers", "2", "--set", "graph_layers=1"], "given twice"),
     (["--model", "location", "--features", "pedestrian_only"], "--features does not apply to --model location"),
     (["--model", "location", "--protocol", "benchmark"], "--protocol does not apply to --model location"),
-    (["--model", "location", "--set", "graph_type=fully_connected"], "the settings of --model location"),
+    (["--model", "location", "--set", "graph_type=fully_connected"], "--model location has no setting 'graph_type'"),
     (["--trapezoid", "0,1,1,1,0.6,0.6,0.4,0.6"], "--trapezoid does not apply to --model graph"),
-    (["--model", "boosted", "--set", "gate_bags=2"], "the settings of --model boosted"),
+    (["--model", "boosted", "--set", "gate_bags=2"], "--model boosted has no setting 'gate_bags'"),
 ])
 def test_bad_overrides_are_one_clear_line(tiny_cache, tmp_path, args, message):
     result = CliRunner().invoke(main, ["train", "--cache", str(tiny_cache), "--out", str(tmp_path / "r"), *args])
     assert result.exit_code == 2, result.output
     assert message in result.output
+    assert len(result.output.strip().splitlines()) == 1 and len(result.output) < 300
     assert not (tmp_path / "r").exists()

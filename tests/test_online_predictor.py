@@ -7,6 +7,7 @@ patience, and are dropped after it; calibration and refusals."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -175,14 +176,10 @@ def test_top_level_names_import_lazily():
 
 
 def test_the_readme_example_runs_as_written(graph_run):
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
-    start = readme.index("    from stipgraph import OnlinePredictor, Pedestrian")
-    block = []
-    for line in readme[start:]:
-        if not line.startswith("    "):
-            break
-        block.append(line[4:])
-    code = "\n".join(block).replace('"runs/paper_h30"', repr(str(graph_run)))
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    (block,) = [code for code in re.findall(r"^```python\n(.*?)^```$", readme, re.M | re.S)
+                if "OnlinePredictor.load(" in code]
+    code = block.replace('"out/demo/run_paper_h30"', repr(str(graph_run)))
     namespace: dict = {}
     exec(compile(code, "README.md", "exec"), namespace)
     forecast = namespace["forecasts"]["ped_3"]

@@ -121,6 +121,16 @@ def _test_delay() -> None:
             raise InputError(f"{SLOW_VIDEO_ENV}={value!r} is not a number of seconds") from None
 
 
+def refuse_missing_clips(reader: Any, root: Path, video_ids: list[str]) -> None:
+    """Visual mode decodes the videos: a root with none of their clips (annotations alone, such as the bundled
+    JAAD set) is one line saying so and what to do, before any weights are loaded or downloaded."""
+    paths = [Path(reader.video_path(root, video_id)) for video_id in video_ids]
+    if paths and not any(path.is_file() for path in paths):
+        raise InputError(f"--mode visual decodes the videos, and none of the {len(paths)} clips is here (e.g. "
+                         f"{paths[0]}); use --mode geometry for the annotations alone, or write a synthetic dataset "
+                         "with clips: stipgraph synth --format jaad --out DIR, then --root DIR (docs/visual.md)", root)
+
+
 def run_features(cfg: FeaturesConfig) -> Path:
     """Extract every selected video (of the shard, if any) into `cfg.out` (+ `.parquet`).
 
@@ -134,7 +144,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
     check_cache_out(cfg.out)
     shard = None if cfg.shard is None else check_shard(cfg.shard)
     reader = get_reader(cfg.dataset)
-    mode = feature_mode(cfg)
+    check_mode_options(cfg)
     options = reader_options(cfg)
     available = reader.list_videos(cfg.root)
     if not available:
@@ -145,6 +155,9 @@ def run_features(cfg: FeaturesConfig) -> Path:
     video_ids = selection if shard is None else shard_videos(selection, shard)
     if not video_ids:
         raise InputError(f"shard {shard[0]}/{shard[1]} has no videos: only {len(selection)} are selected", cfg.root)
+    if cfg.mode == "visual":
+        refuse_missing_clips(reader, cfg.root, video_ids)
+    mode = feature_mode(cfg)  # after the checks above: visual mode may download encoder weights
     splits = reader.read_splits(cfg.root, cfg.split_type)
     content = config_json(cfg, mode)
     digest = config_hash(content)

@@ -5,6 +5,7 @@ and refused with one line when the model has no such setting."""
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -81,6 +82,13 @@ def parse_value(item: str, field: dataclasses.Field, text: str) -> Any:
         raise InputError(f"--set {item!r}: {error}") from None
 
 
+def setting_names(model: str) -> list[str]:
+    """The names `--set NAME=VALUE` takes for `model` (its training settings and its own), sorted."""
+    training, architecture = _fields(registry.get(model))
+    not_settable = set(fields_with(registry.get(model).task.config_class, OPTION))
+    return sorted({*(n for n in training if n not in not_settable), *architecture})
+
+
 def parse_overrides(items: Sequence[str], model: str, given: set[str],
                     flags: dict[str, str] | None = None) -> dict[str, Any]:
     """`--set NAME=VALUE` items -> option values, NAME a training setting or a setting of `model`; a NAME
@@ -92,9 +100,13 @@ def parse_overrides(items: Sequence[str], model: str, given: set[str],
     for item in items:
         name, sep, text = item.partition("=")
         name = name.strip().replace("-", "_")
-        if not sep or name not in fields:
-            raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {sorted(fields)} "
-                             f"(the settings of --model {model})")
+        if not sep:
+            raise InputError(f"--set {item!r}: expected NAME=VALUE, e.g. --set dropout=0.3")
+        if name not in fields:
+            close = difflib.get_close_matches(name, list(fields), n=3, cutoff=0.6)
+            hint = f"did you mean {' or '.join(close)}? " if close else ""
+            raise InputError(f"--set {item!r}: --model {model} has no setting {name!r}; {hint}docs/training.md "
+                             f"shows how to list its {len(fields)} settings")
         if name in given:
             flag = (flags or {}).get(name, "an option")
             raise InputError(f"--set {item!r}: {name} is given twice, by {flag} and by --set; give it once")

@@ -45,8 +45,14 @@ def sample_set(cache, splits: str | Sequence[str], cfg: CrossingTrainConfig, vid
     windows = split_windows(cache, splits, cfg, videos)
     if not windows:
         names = splits if isinstance(splits, str) else ",".join(splits)
-        raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, subset "
-                         f"{cfg.subset}) in split {names!r}", path=path or cache.path)
+        if videos is None and not cache.track_targets(split=splits):
+            present = [name for name in ("train", "val", "test") if cache.track_targets(split=name)]
+            raise InputError(f"has no videos in split {names!r} (it has {', '.join(present) or 'none'}; the bundled "
+                             "JAAD annotations hold train and val alone); give --split "
+                             f"{present[-1] if present else 'val'}", path=path or cache.path)
+        subset = f", subset {cfg.subset}" if cfg.protocol == "benchmark" else ""
+        raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}{subset}) in "
+                         f"split {names!r}; shorter --obs or --horizon give more", path=path or cache.path)
     return SampleSet(cache, windows, cfg.protocol, max_objects=cache.max_objects, resident_mb=cfg.resident_mb)
 
 

@@ -58,6 +58,8 @@ def run_paths(checkpoint: Path) -> tuple[Path, Path]:
 
 def read_run_config(config_path: Path) -> dict[str, Any]:
     """config.json of a run, with its `train` section and a model the registry knows."""
+    if not config_path.parent.exists():
+        raise InputError("no such run folder; give the folder `stipgraph train --out` wrote", path=config_path.parent)
     if not config_path.is_file():
         raise InputError("missing; is this a run directory written by `stipgraph train`?", path=config_path)
     try:
