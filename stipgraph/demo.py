@@ -60,9 +60,9 @@ def run_demo(out: Path, epochs: int | None = None, say: Callable[[str], None] = 
     from stipgraph.extract.config import FeaturesConfig
     from stipgraph.extract.run import run_features
     from stipgraph.graphmodel.evaluation import evaluate
-    from stipgraph.graphmodel.training import train
     from stipgraph.graphmodel.settings.config import EvalConfig
     from stipgraph.graphmodel.settings.options import train_config
+    from stipgraph.graphmodel.training import train
 
     out = Path(out)
     notices: list[str] = []

@@ -107,27 +107,28 @@ def draw_chart(image: np.ndarray, at: tuple[int, int], probabilities: np.ndarray
     patch[:] = (0.3 * patch + 0.7 * np.array(PANEL)).astype(np.uint8)  # see-through: boxes behind stay visible
     cv2.rectangle(image, (left, top), (right, bottom), GREY, 1)
     middle = (top + bottom) // 2
-    for x in range(left + 2, right - 1, 6):
-        cv2.line(image, (x, middle), (min(x + 2, right - 2), middle), GREY, 1)
+    for x in range(left + 3, right - 2, 6):
+        cv2.line(image, (x, middle), (min(x + 2, right - 3), middle), GREY, 1)
     steps = len(probabilities)
-    xs = np.linspace(left + 2, right - 2, max(steps, 2))
-    inner = chart_height - 5
+    pad = max(3, chart_height // 8)  # lines at 0 and 1 stay clear of the frame
+    xs = np.linspace(left + pad, right - pad, max(steps, 2))
+    inner = chart_height - 1 - 2 * pad
 
     def y_of(value: float) -> int:
-        return round(bottom - 2 - float(np.clip(value, 0, 1)) * inner)
+        return round(bottom - pad - float(np.clip(value, 0, 1)) * inner)
 
     line = max(1, style.thickness)
     if truth is not None:
         for step in range(steps):
             if np.isfinite(truth[step]):
                 x1 = round(xs[step])
-                x2 = round(xs[min(step + 1, steps - 1)]) if step + 1 < steps else right - 2
-                cv2.line(image, (x1, y_of(truth[step])), (x2, y_of(truth[step])), TRUTH, line)
+                x2 = round(xs[min(step + 1, steps - 1)]) if step + 1 < steps else right - pad
+                cv2.line(image, (x1, y_of(truth[step])), (x2, y_of(truth[step])), TRUTH, line + 1)
                 if step + 1 < steps and np.isfinite(truth[step + 1]) and truth[step + 1] != truth[step]:
-                    cv2.line(image, (x2, y_of(truth[step])), (x2, y_of(truth[step + 1])), TRUTH, line)
+                    cv2.line(image, (x2, y_of(truth[step])), (x2, y_of(truth[step + 1])), TRUTH, line + 1)
     if steps == 1:
         y = y_of(probabilities[0])
-        cv2.line(image, (left + 2, y), (right - 2, y), probability_colour(probabilities[0]), line, cv2.LINE_AA)
+        cv2.line(image, (left + pad, y), (right - pad, y), probability_colour(probabilities[0]), line, cv2.LINE_AA)
     for step in range(steps - 1):
         colour = probability_colour((probabilities[step] + probabilities[step + 1]) / 2)
         cv2.line(image, (round(xs[step]), y_of(probabilities[step])),

@@ -21,7 +21,7 @@ import pytest
 REPOSITORY = Path(__file__).resolve().parents[1]
 PAGES = ("README.md", *sorted(str(p.relative_to(REPOSITORY)) for p in (REPOSITORY / "docs").glob("*.md")),
          "benchmarks/README.md")
-FENCE = re.compile(r"^```(\w*)\n(.*?)^```$", re.M | re.S)
+FENCE = re.compile(r"^```(\w*)\n(.*?)^```$", re.MULTILINE | re.DOTALL)
 
 pytestmark = pytest.mark.slow
 
@@ -61,7 +61,7 @@ def test_the_demo_names_its_outputs_and_what_to_run_next(clone):
     text = "\n".join(first)
     for name, path in (("run folder", "out/demo/run_paper_h30"), ("cache", "out/demo/jaad_demo.h5"),
                        ("annotations", "out/demo/jaad_demo"), ("val figures", "out/demo/val_paper_h30.json")):
-        assert re.search(rf"^  {name} +{re.escape(path)}\b", text, re.M), (name, text)
+        assert re.search(rf"^  {name} +{re.escape(path)}\b", text, re.MULTILINE), (name, text)
         assert (folder / path).exists(), path
     assert not any(line.startswith(("reusing", "replacing")) for line in first)
     assert any(line.startswith("reusing the feature cache of an earlier demo, out/demo/jaad_demo.h5") for line in second)

@@ -177,7 +177,7 @@ def test_top_level_names_import_lazily():
 
 def test_the_readme_example_runs_as_written(graph_run):
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    (block,) = [code for code in re.findall(r"^```python\n(.*?)^```$", readme, re.M | re.S)
+    (block,) = [code for code in re.findall(r"^```python\n(.*?)^```$", readme, re.MULTILINE | re.DOTALL)
                 if "OnlinePredictor.load(" in code]
     code = block.replace('"out/demo/run_paper_h30"', repr(str(graph_run)))
     namespace: dict = {}
