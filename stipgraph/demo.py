@@ -3,6 +3,7 @@ it made and the commands to run next with those paths."""
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import sys
@@ -108,9 +109,9 @@ def next_steps(result: DemoResult) -> list[str]:
     folder = Path(_shown(result.run)).parent
     video = result.video
     snippet = (f"from stipgraph import OnlinePredictor, Pedestrian; "
-               f"p = OnlinePredictor.load({run!r}, width=1920, height=1080); "
-               "f = [p.update(t, [Pedestrian('ped_1', (810 + t, 402, 862 + t, 540))]) for t in range(40)][-1]; "
-               "print(f['ped_1'].probabilities.round(3))")
+               f"p = OnlinePredictor.load({json.dumps(run)}, width=1920, height=1080); "
+               'f = [p.update(t, [Pedestrian("ped_1", (810 + t, 402, 862 + t, 540))]) for t in range(40)][-1]; '
+               'print(f["ped_1"].probabilities.round(3))')
     predict = [stipgraph, "predict", "--dataset", "jaad", "--root", root, "--video", video, "--checkpoint", run,
                "--out", str(folder / f"{video}.mp4")]
     export = [stipgraph, "export", "--checkpoint", run, "--format", "onnx", "--out", str(folder / "step.onnx")]
