@@ -111,7 +111,7 @@ def test_cli_set_overrides_reach_the_run_config(tiny_cache, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--set", "no_such_field=1"], "--model graph has no setting 'no_such_field'; docs/training.md"),
-    (["--set", "hiden_size=8"], "has no setting 'hiden_size'; did you mean hidden_size?"),
+    (["--set", "hiden_size=8"], "has no setting 'hiden_size'; did you mean hidden_size"),
     (["--set", "dropout"], "expected NAME=VALUE, e.g. --set dropout=0.3"),
     (["--epochs", "2.5"], "Invalid value for '--epochs': '2.5' is not a whole number >= 1"),
     (["--set", "temporal=maybe"], "expected true or false"),
