@@ -89,6 +89,12 @@ def _settings_options(command: Callable[..., Any]) -> Callable[..., Any]:
                           f"{_default(model, 'adjacency_norm')}."),
         click.option("--features", type=click.Choice(choices_of(model, "features")), default=None,
                      help=f"Node features the crossing networks see {_default(model, 'features')}."),
+        click.option("--appearance", type=click.Choice(choices_of(crossing, "appearance")), default=None,
+                     help="Crossing models: per-box appearance flags the pedestrian node reads beside its box (a "
+                          "JAAD cache's; unknown where a box has none): none, orientation (front/back/left/right), "
+                          "or all (orientation and the 20 appearance flags); training hides them on a random "
+                          f"--set appearance_dropout share of windows (default {default_of(crossing, 'appearance_dropout')}) "
+                          f"{_default(crossing, 'appearance')}."),
         click.option("--batch-size", type=click.IntRange(1), default=None,
                      help=f"Windows per batch {_default(crossing, 'batch_size')}."),
         click.option("--resident-mb", type=click.FloatRange(0), default=None,
@@ -208,10 +214,12 @@ def train(overrides: tuple[str, ...], from_cv: Path | None, **options: Any) -> N
               help="Seed of the first repeat's folds.")
 @click.option("--bootstrap", type=click.IntRange(0), default=default_of(CVConfig, "bootstrap"), show_default=True,
               help="Draws of the video bootstrap behind each interval.")
+@click.option("--hide-appearance", is_flag=True,
+              help="Also score every fold with the appearance flags hidden (unknown), under `hidden` in the JSON.")
 @click.option("--no-progress", is_flag=True, help="Hide the per-fold progress bar.")
 @guarded
 def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int, repeats: int, fold_seed: int,
-       bootstrap: int, no_progress: bool, **options: Any) -> None:
+       bootstrap: int, hide_appearance: bool, no_progress: bool, **options: Any) -> None:
     """Grouped k-fold cross-validation over every labelled video (train and val; never test).
 
     Folds are disjoint by video and stratified by label; each fold's model trains on the other
@@ -228,12 +236,18 @@ def cv(overrides: tuple[str, ...], json_out: Path, out: Path | None, folds: int,
     settings = train_config(overrides, _flags(), out=out or Path(json_out).with_suffix(".folds"),
                             **_without_defaults_set(options, overrides))
     config = CVConfig(train=settings, json_out=json_out, out=out, folds=folds, repeats=repeats,
-                      fold_seed=fold_seed, bootstrap=bootstrap, progress=not no_progress)
+                      fold_seed=fold_seed, bootstrap=bootstrap, hide_appearance=hide_appearance,
+                      progress=not no_progress)
     result = run_cv(config)
     summary = {**result["value"], "ci95": result["metrics"], "split": f"cv ({result['videos']} videos)",
                "protocol": result["train"].get("protocol", result["task"]), "horizon": result["train"]["horizon_frames"],
                "temperature": result["calibration"]["temperature"], "fitted_on": "cv"}
     click.echo(format_metrics(summary))
+    if "hidden" in result:
+        click.echo("with the appearance flags hidden:")
+        click.echo(format_metrics({**result["hidden"]["value"], "ci95": result["hidden"]["metrics"],
+                                   "split": summary["split"], "protocol": summary["protocol"],
+                                   "horizon": summary["horizon"]}))
     click.echo(f"cross-validation written to {json_out}")
 
 
@@ -280,6 +294,8 @@ def compare(first: Path, second: Path, bootstrap: int, json_out: Path | None) ->
 @click.option("--bootstrap", type=click.IntRange(0), default=None,
               help="Draws of the video bootstrap behind each 95% interval (0: no intervals) "
                    f"{_default(EvalConfig, 'bootstrap')}.")
+@click.option("--hide-appearance", is_flag=True,
+              help="Score a run trained with --appearance with every box's appearance flags hidden (unknown).")
 @guarded
 def evaluate(**options: Any) -> None:
     """Score a trained run on one split and print the metrics."""

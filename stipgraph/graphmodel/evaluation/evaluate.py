@@ -4,7 +4,9 @@ scaling, and optionally a reliability diagram (PNG), for every model of the regi
 The temperature comes from the run's calibration.json, fitted on the val split when training
 ended; a run without one (or whose weights changed since) is calibrated on val here and the record
 written into the run. The temperature is never fitted on the split being scored unless that split
-is val; a run trained on train and val has none.
+is val; a run trained on train and val has none. With `hide_appearance` a run that reads appearance
+flags (`--appearance`) is scored with every box's flags unknown (its temperature still comes from
+its predictions with them).
 """
 
 from __future__ import annotations
@@ -69,14 +71,15 @@ def add_calibration(result: dict[str, Any], task: Any, cfg: Any, samples: Any, o
 
 
 def _calibration_for(run: rundir.LoadedRun, cache, cfg: Any, split: str, samples: Any,
-                     outputs: dict[str, np.ndarray]) -> dict[str, Any] | None:
+                     outputs: dict[str, np.ndarray], reuse: bool = True) -> dict[str, Any] | None:
     """The run's current calibration record, or one fitted now on val with the run's own settings
-    (and written into the run); None for a run without val."""
+    (and written into the run); None for a run without val. `reuse`: `outputs` may serve when they are
+    of val with the run's settings (not when the appearance was hidden)."""
     calibration = current_calibration(run)
     if calibration is not None or not run.train.selects_on_val:
         return calibration
     task, run_cfg = run.spec.task, run.train
-    if split == "val" and dataclasses.replace(cfg, resident_mb=run_cfg.resident_mb) == run_cfg:
+    if reuse and split == "val" and dataclasses.replace(cfg, resident_mb=run_cfg.resident_mb) == run_cfg:
         val_set, val_outputs = samples, outputs
     else:
         try:
@@ -105,8 +108,14 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
         check_cache_identity(cache, loaded, Path(cfg.cache))
         fps = float(cache.fps)
         samples = task.sample_set(cache, cfg.split, settings)
+        if cfg.hide_appearance:
+            if not getattr(samples, "appearance_width", 0):
+                raise InputError("--hide-appearance: this run reads no appearance flags (trained with --appearance "
+                                 "none, or a model without them)", path=loaded.run_dir)
+            samples = samples.hidden_appearance()
         outputs = loaded.predict(samples, horizon)
-        calibration = _calibration_for(loaded, cache, settings, cfg.split, samples, outputs)
+        calibration = _calibration_for(loaded, cache, settings, cfg.split, samples, outputs,
+                                       reuse=not cfg.hide_appearance)
     result: dict[str, Any] = {**task.result_head(settings), "split": cfg.split, "horizon": horizon}
     result.update(task.metrics(settings, samples, outputs))
     add_calibration(result, task, settings, samples, outputs,

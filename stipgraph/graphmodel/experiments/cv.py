@@ -10,7 +10,9 @@ finished fold leaves its predictions in `<out>/r<repeat>_f<fold>/oof.npz`; a kil
 same options, keeps those, resumes the fold it was in from its last.pt and goes on with the next; one with
 other options is refused once a fold is finished, and replaces the folder while none is. The settings are
 checked (the model config built as each fold builds it) before anything is written. The pooled scored
-arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.experiments.compare`).
+arrays go to `<out>/pooled.npz`, for paired comparisons (`graphmodel.experiments.compare`). With
+`hide_appearance` each fold's run also scores its held-out windows with their appearance flags hidden
+(unknown), and the JSON's `hidden` holds the pooled metrics of those predictions.
 """
 
 from __future__ import annotations
@@ -163,6 +165,9 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
         identity_of_cache = cache.identity()
         everything = task.sample_set(cache, LABELLED_SPLITS, train_cfg)
         train.model_config(spec, train_cfg, task.facts(train_cfg, everything, cache))  # bad settings before writing
+        if cfg.hide_appearance and not getattr(everything, "appearance_width", 0):
+            raise InputError("--hide-appearance: the model reads no appearance flags (give --appearance "
+                             "orientation or all)")
         labelled_videos = sorted({row["video"] for row in cache.rows(LABELLED_SPLITS)})
     videos = np.array([w.video for w in everything.windows])
     labels = np.array([int(w.label) for w in everything.windows])
@@ -172,6 +177,7 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
             for fold, held in enumerate(assign_folds(videos, labels, cfg.folds, cfg.fold_seed + repeat))]
     row_of = {w.key: i for i, w in enumerate(everything.windows)}
     pooled: list[dict[str, np.ndarray]] = []
+    hidden_pooled: list[dict[str, np.ndarray]] = []
     fold_results = []
     bar = tqdm(plan, desc=f"cv {spec.name}", unit="fold", file=sys.stderr, disable=not cfg.progress)
     for repeat, fold, held in bar:
@@ -199,6 +205,14 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
                            for name, values in done["outputs"].items()})
         for name, values in done["outputs"].items():
             pooled[repeat][name][rows] = values
+        if cfg.hide_appearance:
+            loaded = rundir.load_run(fold_dir / "run", train_cfg.device)
+            hidden = loaded.predict(held_set.hidden_appearance(), loaded.horizon)
+            if repeat == len(hidden_pooled):
+                hidden_pooled.append({name: np.full((len(everything),) + values.shape[1:], np.nan)
+                                      for name, values in hidden.items()})
+            for name, values in hidden.items():
+                hidden_pooled[repeat][name][rows] = values
         bar.set_postfix(repeat=repeat, fold=fold)
     bar.close()
     if any(np.isnan(values).any() for outputs in pooled for values in outputs.values()):
@@ -206,6 +220,8 @@ def run_cv(cfg: CVConfig) -> dict[str, Any]:
     scored = [task.interval_arrays(train_cfg, everything, outputs) for outputs in pooled]
     _save_pooled(folder / POOLED_FILE, [w.key for w in everything.windows], scored)
     result = _summarise(cfg, spec, train_cfg, task, everything, pooled, scored, fold_results)
+    if hidden_pooled:
+        result["hidden"] = _hidden_summary(cfg, train_cfg, task, everything, hidden_pooled)
     result["cache"] = identity_of_cache
     result["pooled_file"] = str(folder / POOLED_FILE)
     result["seconds"] = round(time.perf_counter() - started, 1)
@@ -261,6 +277,16 @@ def _summarise(cfg: CVConfig, spec: Any, train_cfg: TrainConfig, task: Any, ever
         "reliability": _json_ready(reliability),
         "per_fold": fold_results,
     }
+
+
+def _hidden_summary(cfg: CVConfig, train_cfg: TrainConfig, task: Any, everything: Any,
+                    pooled: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    """`value` and bootstrap `metrics` of the out-of-fold predictions made with the appearance flags hidden."""
+    metrics = [task.metrics(train_cfg, everything, outputs) for outputs in pooled]
+    replicates = [metric_replicates(*task.interval_arrays(train_cfg, everything, outputs), draws=cfg.bootstrap,
+                                    seed=repeat) for repeat, outputs in enumerate(pooled)]
+    return {"value": _json_ready(metrics[0] if len(metrics) == 1 else _mean_of(metrics)),
+            "metrics": _json_ready(summarise(combine(replicates)))}
 
 
 def _mean_of(results: list[dict[str, Any]]) -> dict[str, Any]:

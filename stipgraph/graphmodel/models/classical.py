@@ -26,6 +26,12 @@ mode; no label, track kind or track attribute is an input.
   mean of `gate_bags` (default 5) estimators, each fitted on a bootstrap sample of the train
   videos.
 
+With `--appearance` (orientation or all), `boosted` and `boosted_switching` (its experts and
+recogniser) also read the appearance columns (`tasks.appearance`: the flags and a known column per
+group) of the observed frames `APPEARANCE_LAGS` before the last one; fitting hides them (as
+unknown) on a random `appearance_dropout` share of the train windows, so the model also serves
+boxes whose appearance is not known. `constant_velocity` reads the box alone.
+
 `fit` returns a plain dict (the config's fields and `estimator`: scikit-learn estimators, lists,
 dicts and numbers) that `graphmodel.training.rundir` stores in skops' safe format, never as a pickle.
 """
@@ -42,11 +48,18 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
-from stipgraph.graphmodel.settings.config import DERIVED, config_from_dict, config_to_dict, setting
+from stipgraph.graphmodel.settings.config import (
+    APPEARANCE_CHOICES,
+    DERIVED,
+    config_from_dict,
+    config_to_dict,
+    setting,
+)
 
 VELOCITY_LAG_FRAMES = 5  # constant velocity: mean velocity over the last 5 frame steps
 MOTION_LAGS = (1, 3, 5, 10, 15)  # boosted: backward-difference lags in frames
 BENCHMARK_OFFSETS = (30, 45, 60)  # benchmark: frames ahead the event lies (the protocol's range)
+APPEARANCE_LAGS = (0, 5, 10, 15, 29)  # --appearance: frames before the last observed one whose columns are read
 
 
 def window_boxes(samples) -> np.ndarray:
@@ -115,9 +128,25 @@ def motion_features(boxes: np.ndarray) -> np.ndarray:
     return np.concatenate(columns, axis=1)
 
 
-def boosted_rows(boxes: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """One row (W * K, F + 1) per window and future offset: the window's motion features and the offset."""
+def appearance_features(samples) -> np.ndarray | None:
+    """The appearance columns (W, len(APPEARANCE_LAGS) * width) of each window's observed frames APPEARANCE_LAGS
+    before its last one (clipped to the window's first), 0 where hidden; None when the set has none."""
+    width = getattr(samples, "appearance_width", 0)
+    if not width:
+        return None
+    rows = []
+    for index in range(len(samples.windows)):
+        columns = samples.window_appearance(index)  # (T, width)
+        rows.append(columns[[max(len(columns) - 1 - lag, 0) for lag in APPEARANCE_LAGS]].reshape(-1))
+    return np.stack(rows).astype(np.float64) if rows else np.zeros((0, len(APPEARANCE_LAGS) * width))
+
+
+def boosted_rows(boxes: np.ndarray, offsets: np.ndarray, appearance: np.ndarray | None = None) -> np.ndarray:
+    """One row (W * K, F + 1) per window and future offset: the window's motion features (and `appearance`
+    features, when given) and the offset."""
     features = motion_features(boxes)  # (W, F)
+    if appearance is not None:
+        features = np.concatenate([features, appearance], axis=1)
     repeated = np.repeat(features, len(offsets), axis=0)  # (W*K, F)
     step = np.tile(offsets, len(features))[:, None]  # (W*K, 1)
     return np.concatenate([repeated, step], axis=1)
@@ -135,8 +164,11 @@ def context_features(samples) -> np.ndarray:
 
 
 def switching_features(samples) -> np.ndarray:
-    """Window features (W, F) of `boosted_switching`: box motion and scene context."""
-    return np.concatenate([motion_features(window_boxes(samples)), context_features(samples)], axis=1)
+    """Window features (W, F) of `boosted_switching`: box motion, scene context and, when the set has them,
+    the appearance features."""
+    appearance = appearance_features(samples)
+    return np.concatenate([motion_features(window_boxes(samples)), context_features(samples)]
+                          + ([] if appearance is None else [appearance]), axis=1)
 
 
 EGO_LATERAL_LAGS = (1, 5, 10, 20, 29)  # boosted_switching recogniser: lags of the ego-compensated lateral motion
@@ -279,7 +311,8 @@ def design_matrix(name: str, samples, protocol: str, horizon: int) -> tuple[np.n
     """Rows (W * n_offsets, F) of a sample set for model `name`, and the offsets (n_offsets,)."""
     offsets = future_offsets(protocol, horizon)
     boxes = window_boxes(samples)
-    rows = extrapolated_rows(boxes, offsets) if name == "constant_velocity" else boosted_rows(boxes, offsets)
+    rows = (extrapolated_rows(boxes, offsets) if name == "constant_velocity"
+            else boosted_rows(boxes, offsets, appearance_features(samples)))
     return rows, offsets
 
 
@@ -295,6 +328,10 @@ def probabilities(fitted: dict[str, Any], samples, horizon_frames: int | None = 
     """(W, K) crossing probabilities of a fitted classical model (a dict as `run_classical` stores it)."""
     protocol, horizon = fitted["protocol"], int(fitted["horizon_frames"])
     horizon = horizon if horizon_frames is None else int(horizon_frames)
+    groups = APPEARANCE_CHOICES[fitted.get("appearance", "none")]
+    if tuple(getattr(samples, "appearance_groups", ())) != groups:
+        raise ValueError(f"the model reads the appearance groups {list(groups)}, the windows hold "
+                         f"{list(getattr(samples, 'appearance_groups', ()))}")
     if len(samples) == 0:
         return np.zeros((0, horizon))
     if fitted["model"] == "boosted_switching":
@@ -321,14 +358,22 @@ class ClassicalConfig:
     horizon_frames: int = setting(roles=(DERIVED,))
     obs_frames: int = setting(roles=(DERIVED,))
     features: str = setting("", roles=(DERIVED,))  # what the model reads, in words
+    appearance: str = setting("none", roles=(DERIVED,))  # the run's --appearance (none: boxes and scene alone)
+    appearance_dropout: float = setting(0.0, roles=(DERIVED,))  # share of train windows fitted with it hidden
 
     def __post_init__(self) -> None:
-        self.features = self.features or FEATURE_DESCRIPTIONS.get(self.model, "")
+        if self.appearance != "none" and self.model == "constant_velocity":
+            raise ValueError("model constant_velocity extrapolates the box alone; --appearance does not apply to it")
+        described = FEATURE_DESCRIPTIONS.get(self.model, "")
+        if self.appearance != "none":
+            described += f", {self.appearance} appearance flags of {len(APPEARANCE_LAGS)} observed frames"
+        self.features = self.features or described
 
     @classmethod
     def for_run(cls, name: str, architecture: dict[str, Any], facts: dict[str, Any], horizon_frames: int):
         return cls(model=name, protocol=str(facts["protocol"]), horizon_frames=int(horizon_frames),
-                   obs_frames=int(facts["obs_frames"]), **architecture)
+                   obs_frames=int(facts["obs_frames"]), appearance=str(facts.get("appearance", "none")),
+                   appearance_dropout=float(facts.get("appearance_dropout", 0.0)), **architecture)
 
     @property
     def gate_stride(self) -> int | None:
@@ -365,8 +410,15 @@ class SwitchingConfig(ClassicalConfig):
 def fit(config: ClassicalConfig, train_set, gate_set=None, seed: int = 0, num_threads: int = 1) -> dict[str, Any]:
     """The fitted model as a plain dict: the config's fields and `estimator` (see `probabilities`).
 
-    `gate_set`: the denser train windows of `config.gate_stride` for the switching recogniser.
+    `gate_set`: the denser train windows of `config.gate_stride` for the switching recogniser. With
+    appearance columns, a random `config.appearance_dropout` share of each set's windows is fitted with
+    them hidden (drawn from `seed`).
     """
+    if getattr(train_set, "appearance_width", 0) and config.appearance_dropout > 0:
+        rng = np.random.default_rng(seed)
+        train_set = train_set.hidden_appearance(rng.random(len(train_set)) < config.appearance_dropout)
+        if gate_set is not None:
+            gate_set = gate_set.hidden_appearance(rng.random(len(gate_set)) < config.appearance_dropout)
     with threadpool_limits(max(1, num_threads)):
         if config.model == "boosted_switching":
             estimator: Any = fit_switching(train_set, config.protocol, config.horizon_frames, seed, gate_set,

@@ -24,6 +24,9 @@ LR_SCHEDULES = ("cosine", "plateau", "none")
 SWITCHING_LOSSES = ("mixed", "teacher")
 DEFAULT_OBS_FRAMES = {"paper": 30, "benchmark": 16, "location": 30}
 """Observed frames T when none is given, per protocol (the location task has its own protocol)."""
+APPEARANCE_CHOICES = {"none": (), "orientation": ("orientation",), "all": ("orientation", "appearance")}
+"""`--appearance` -> the groups of the cache's per-box appearance flags (cache.schema.APPEARANCE_GROUPS) a
+crossing run reads, in this order: none (the boxes and scene alone), JAAD's body orientation, or every flag."""
 
 RUNTIME = "runtime"
 """Role of a field that says how a run is carried out, not what it learns: a resume may change it, and a
@@ -275,14 +278,24 @@ class CrossingTrainConfig(TrainConfig):
     observed_weight: float = 0.5  # weight of the observed-frame crossing loss
     onset_weight: float = 1.0  # future loss weight of onset windows (not crossing at the last observed frame)
     switching_loss: str = setting("mixed", choices=SWITCHING_LOSSES)  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
+    appearance: str = setting("none", choices=tuple(APPEARANCE_CHOICES))  # per-box flags the pedestrian node reads (APPEARANCE_CHOICES)
+    appearance_dropout: float = 0.3  # training: chance that a window's appearance groups are all hidden (unknown)
 
     @property
     def protocol_name(self) -> str:
         return self.protocol
 
+    @property
+    def appearance_groups(self) -> tuple[str, ...]:
+        """The cache's appearance groups the run reads (empty for `appearance` none)."""
+        return APPEARANCE_CHOICES[self.appearance]
+
     def resolved(self) -> CrossingTrainConfig:
         """Protocol defaults too: the benchmark predicts one label (horizon 1)."""
         check_choices(self)
+        dropout = self.appearance_dropout
+        if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0.0 <= dropout < 1.0:
+            raise ValueError(f"appearance_dropout must be a probability in [0, 1), not {dropout!r}")
         if not self.onset_weight > 0:
             raise ValueError(f"onset_weight must be positive, not {self.onset_weight}")
         aux_loss_weights(self.aux_weight, self.aux_weights)
@@ -318,6 +331,7 @@ class CVConfig:
     repeats: int = 1
     fold_seed: int = 0  # repeat r shuffles with fold_seed + r
     bootstrap: int = DRAWS
+    hide_appearance: bool = False  # also score the folds with the appearance flags hidden (`hidden` in the JSON)
     progress: bool = True
 
     @property
@@ -340,6 +354,7 @@ class EvalConfig:
     reliability_out: Path | None = setting(None, roles=(PATH,))  # reliability diagram PNG, before/after calibration
     resident_mb: float = RESIDENT_MB  # see TrainConfig
     bootstrap: int = 1000  # draws of the video-bootstrap 95% intervals (0: none)
+    hide_appearance: bool = False  # score with the run's appearance groups hidden (every box unknown)
     batch_size: int = 256
     device: str = "cpu"
     num_threads: int = 2

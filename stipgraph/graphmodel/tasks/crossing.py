@@ -2,7 +2,8 @@
 window loss, and the protocol's metrics and calibration data of (W, K) future crossing logits.
 
 Windows come from the cache index by split (or by video, for cross-validation); inputs only from
-feature arrays and boxes (`crossing_samples`), never from labels, track kinds or attributes.
+feature arrays, boxes and the appearance flags a run chose (`crossing_samples`, `appearance`), never from
+labels, track kinds or attributes.
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ import torch
 from torch.nn import functional as F
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.scoring.calibrate import apply_temperature
-from stipgraph.graphmodel.settings.config import CrossingTrainConfig, EvalConfig, aux_loss_weights
-from stipgraph.graphmodel.scoring.metrics import benchmark_metrics, paper_metrics
 from stipgraph.graphmodel.models.layers import switching_branch_logits
+from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+from stipgraph.graphmodel.scoring.metrics import benchmark_metrics, paper_metrics
+from stipgraph.graphmodel.settings.config import CrossingTrainConfig, EvalConfig, aux_loss_weights
+from stipgraph.graphmodel.tasks.appearance import appearance_width, check_cache_groups
 from stipgraph.graphmodel.tasks.crossing_samples import INPUT_KEYS, TARGET_KEYS, SampleSet
 from stipgraph.graphmodel.tasks.losses import masked_bce, positive_weight
 from stipgraph.protocols import PROTOCOLS, SUBSETS, Window, make_windows
@@ -41,13 +43,16 @@ def split_windows(cache, splits: str | Sequence[str], cfg: CrossingTrainConfig,
 
 def sample_set(cache, splits: str | Sequence[str], cfg: CrossingTrainConfig, videos: Collection[str] | None = None,
                path=None) -> SampleSet:
-    """The protocol windows of `splits` as a SampleSet; no window at all is an InputError naming the cache."""
+    """The protocol windows of `splits` as a SampleSet, with the appearance groups of `cfg.appearance` (a cache
+    without them is an InputError); no window at all is an InputError naming the cache."""
+    groups = check_cache_groups(cache, cfg.appearance)
     windows = split_windows(cache, splits, cfg, videos)
     if not windows:
         names = splits if isinstance(splits, str) else ",".join(splits)
         raise InputError(f"no {cfg.protocol} windows (obs {cfg.obs_frames}, horizon {cfg.horizon_frames}, subset "
                          f"{cfg.subset}) in split {names!r}", path=path or cache.path)
-    return SampleSet(cache, windows, cfg.protocol, max_objects=cache.max_objects, resident_mb=cfg.resident_mb)
+    return SampleSet(cache, windows, cfg.protocol, max_objects=cache.max_objects, resident_mb=cfg.resident_mb,
+                     appearance=groups, appearance_dropout=cfg.appearance_dropout)
 
 
 def model_inputs(batch: dict[str, torch.Tensor], device: torch.device | str) -> dict[str, torch.Tensor]:
@@ -152,9 +157,13 @@ class CrossingTask:
         return sample_set(cache, splits, cfg, videos)
 
     def facts(self, cfg: CrossingTrainConfig, train_set: SampleSet, cache) -> dict[str, Any]:
-        """What a model config needs of the data: the cache's dims, its class count, the windows."""
-        return {**cache.identity(), "n_object_classes": int(train_set.n_object_classes),
-                "protocol": cfg.protocol, "obs_frames": int(cfg.obs_frames)}
+        """What a model config needs of the data: the cache's dims (the pedestrian's with the appearance columns),
+        its class count, the windows, the appearance groups read and their training dropout."""
+        identity = cache.identity()
+        return {**identity, "n_object_classes": int(train_set.n_object_classes),
+                "pedestrian_dim": int(identity["pedestrian_dim"]) + appearance_width(cfg.appearance_groups),
+                "protocol": cfg.protocol, "obs_frames": int(cfg.obs_frames), "appearance": cfg.appearance,
+                "appearance_dropout": float(cfg.appearance_dropout) if cfg.appearance_groups else 0.0}
 
     def run_facts(self, cfg: CrossingTrainConfig, train_set: SampleSet, cache) -> dict[str, Any]:
         """What a crossing run records beside its configs: N, the object slots of its batches."""
@@ -211,7 +220,13 @@ class CrossingTask:
         return {"protocol": cfg.protocol}
 
     def result_tail(self, cfg: CrossingTrainConfig, samples: SampleSet, outputs: dict[str, np.ndarray]) -> dict:
-        return {"subset": cfg.subset, "obs_frames": int(cfg.obs_frames)}
+        """The keys after the metrics: the windows' settings, and for a run reading appearance flags which groups
+        and whether they were hidden."""
+        tail = {"subset": cfg.subset, "obs_frames": int(cfg.obs_frames)}
+        if samples.appearance_width:
+            tail.update(appearance=cfg.appearance, appearance_hidden=bool(samples.hidden is not None
+                                                                            and samples.hidden.all()))
+        return tail
 
 
 CROSSING = CrossingTask()

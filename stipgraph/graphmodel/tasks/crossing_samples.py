@@ -3,12 +3,14 @@
 Each track a window needs is read from the cache and held in memory (objects stay ragged), all of
 a split at once when it fits the memory budget, else through a bounded store; a batch gathers the
 observed frames of its windows and pads objects to N, the largest object count of any frame of
-the loaded tracks. Inputs come only from feature arrays and boxes: no
-label, track kind or per-track attribute ever enters an input tensor.
+the loaded tracks. Inputs come only from feature arrays, boxes and, when a run reads them
+(`--appearance`), the per-box appearance flags of the observed frames appended to the pedestrian
+node (`tasks.appearance`): no label, track kind or per-track attribute ever enters an input tensor.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -20,6 +22,7 @@ import torch
 from stipgraph.cache.reader import open_cache
 from stipgraph.cache.spatial import context_spatial_vectors
 from stipgraph.graphmodel.settings.config import RESIDENT_MB
+from stipgraph.graphmodel.tasks.appearance import appearance_width, track_columns
 from stipgraph.graphmodel.tasks.statistics import RunningStats, mean_std
 from stipgraph.protocols import PROTOCOLS, Window, binarise_behaviour
 
@@ -35,7 +38,7 @@ TARGET_KEYS = ("future", "observed", "observed_mask", "aux", "aux_mask", "label"
 class TrackSamples:
     """One track's inputs and targets, in memory; objects are ragged rows by frame."""
 
-    pedestrian: np.ndarray  # (L, Dp) float32
+    pedestrian: np.ndarray  # (L, Dp) float32, the appearance columns (if any) last
     context: np.ndarray  # (L, Dc) float32, video context at the track's frames
     context_spatial: np.ndarray  # (L, 8) float32
     object_offsets: np.ndarray  # (L+1,) int64
@@ -51,9 +54,14 @@ class TrackSamples:
         return int(counts.max()) if counts.size else 0
 
 
-def load_track_samples(cache, video: str, track: str, context: np.ndarray) -> TrackSamples:
-    """Read one track from an open `FeatureCache`; `context` is the video's (n_frames, Dc)."""
+def load_track_samples(cache, video: str, track: str, context: np.ndarray,
+                       appearance: Sequence[str] = ()) -> TrackSamples:
+    """Read one track from an open `FeatureCache`; `context` is the video's (n_frames, Dc); the columns of the
+    `appearance` groups are appended to its pedestrian rows."""
     arrays = cache.load_track(video, track)
+    pedestrian = np.asarray(arrays.pedestrian, dtype=np.float32)
+    if appearance:
+        pedestrian = np.concatenate([pedestrian, track_columns(arrays, appearance)], axis=1)
     width, height = cache.video_size(video)
     frames = np.asarray(arrays.frames, dtype=np.int64)
     length = len(frames)
@@ -61,7 +69,7 @@ def load_track_samples(cache, video: str, track: str, context: np.ndarray) -> Tr
     cross = labels.get("cross")
     cross = np.full(length, -1, dtype=np.int8) if cross is None else np.asarray(cross, dtype=np.int8)
     return TrackSamples(
-        pedestrian=np.asarray(arrays.pedestrian, dtype=np.float32),
+        pedestrian=pedestrian,
         context=np.asarray(context[frames], dtype=np.float32),
         context_spatial=context_spatial_vectors(arrays.boxes, width, height),
         object_offsets=np.asarray(arrays.object_offsets, dtype=np.int64),
@@ -85,8 +93,10 @@ class TrackStore:
     bounded to `budget_bytes` (the store then opens its own read handle and keeps it).
     `loads` counts track reads and `peak_bytes` the most track bytes held at once."""
 
-    def __init__(self, cache, keys: Sequence[tuple[str, str]], budget_bytes: float | None):
+    def __init__(self, cache, keys: Sequence[tuple[str, str]], budget_bytes: float | None,
+                 appearance: Sequence[str] = ()):
         self.keys = list(dict.fromkeys(keys))
+        self.appearance = tuple(appearance)
         self.path = cache.path
         self.sizes = {key: cache.track_nbytes(*key) for key in self.keys} if budget_bytes else {}
         stored = sum(self.sizes.values())
@@ -113,7 +123,7 @@ class TrackStore:
 
     def _read(self, cache, video: str, track: str) -> TrackSamples:
         self.loads += 1
-        return load_track_samples(cache, video, track, self._context(cache, video))
+        return load_track_samples(cache, video, track, self._context(cache, video), self.appearance)
 
     def _handle(self):
         if self._cache is None:
@@ -203,16 +213,24 @@ class SampleSet:
     feature statistics come from one streaming pass, and a shuffled epoch visits tracks in a
     random order, windows shuffled within chunks of tracks that fill half the budget, so each
     track is read about once per epoch. Memory then stays bounded whatever the split's size.
+
+    `appearance` names the cache's appearance groups whose columns end the pedestrian rows
+    (`tasks.appearance`; none: the rows as cached). With `appearance_dropout` p > 0, each shuffled
+    pass (a training epoch) hides the groups of each window with probability p, drawn from the
+    epoch's generator after the order: every appearance column of all its frames 0, as for a box
+    without appearance record. `hidden_appearance` gives a view with chosen windows hidden.
     """
 
     def __init__(self, cache, windows: Sequence[Window], protocol: str, max_objects: int | None = None,
-                 resident_mb: float | None = RESIDENT_MB):
+                 resident_mb: float | None = RESIDENT_MB, appearance: Sequence[str] = (),
+                 appearance_dropout: float = 0.0):
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {PROTOCOLS}, not {protocol!r}")
         self.protocol = protocol
         self.windows = list(windows)
+        self._set_appearance(appearance, appearance_dropout)
         keys = [(window.video, window.track) for window in self.windows]
-        self.store = TrackStore(cache, keys, None if not resident_mb else resident_mb * 1e6)
+        self.store = TrackStore(cache, keys, None if not resident_mb else resident_mb * 1e6, self.appearance_groups)
         self.n_object_classes = len(cache.attrs.get("object_classes") or ())
         lengths = {(row["video"], row["track"]): int(row["n_frames"]) for row in cache.index}
         for window in self.windows:
@@ -220,7 +238,8 @@ class SampleSet:
             needed = window.stop + (window.horizon if protocol == "paper" else 0)
             if needed > length:
                 raise ValueError(f"window {window} runs past its track ({length} boxes)")
-        self.dims = {"pedestrian": cache.pedestrian_dim, "context": cache.context_dim, "objects": cache.object_dim}
+        self.dims = {"pedestrian": cache.pedestrian_dim + self.appearance_width, "context": cache.context_dim,
+                     "objects": cache.object_dim}
         dims = {name: 8 if "spatial" in name else self.dims[name] for name in STAT_GROUPS}
         largest = 0
         if self.streaming:
@@ -236,12 +255,20 @@ class SampleSet:
             self._stats = {name: mean_std([getattr(t, name) for t in tracks], dims[name]) for name in STAT_GROUPS}
         self.max_objects = max(largest, 1) if max_objects is None else max(max_objects, largest, 1)
 
+    def _set_appearance(self, appearance: Sequence[str], dropout: float) -> None:
+        self.appearance_groups = tuple(appearance)
+        self.appearance_width = appearance_width(self.appearance_groups)
+        self.appearance_dropout = float(dropout)
+        self.hidden: np.ndarray | None = None  # (W,) bool: windows whose appearance columns read as unknown
+        self._epoch_hidden: np.ndarray | None = None  # the current training epoch's dropout draw
+
     @classmethod
     def from_tracks(cls, tracks: Sequence[TrackSamples], protocol: str, dims: dict[str, int], max_objects: int,
-                    n_object_classes: int = 0) -> SampleSet:
+                    n_object_classes: int = 0, appearance: Sequence[str] = ()) -> SampleSet:
         """One window over every row of each of `tracks` (in memory; no cache), named ("", "0"), ("", "1"), ...:
         what a run's predictor scores for tracks assembled elsewhere (the online predictor's window
-        buffer). The tracks must be equally long; nothing is known of their future (no targets)."""
+        buffer). The tracks must be equally long; nothing is known of their future (no targets). Their
+        pedestrian rows end with the columns of the `appearance` groups."""
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {PROTOCOLS}, not {protocol!r}")
         lengths = {len(track.pedestrian) for track in tracks}
@@ -249,6 +276,7 @@ class SampleSet:
             raise ValueError(f"tracks must be non-empty and equally long, got lengths {sorted(lengths)}")
         samples = cls.__new__(cls)
         samples.protocol = protocol
+        samples._set_appearance(appearance, 0.0)
         keys = [("", str(index)) for index in range(len(tracks))]
         length = lengths.pop() if lengths else 0
         samples.windows = [Window(video, track, 0, length, 0, -1, False) for video, track in keys]
@@ -263,6 +291,35 @@ class SampleSet:
     def streaming(self) -> bool:
         """True when tracks stream from the cache rather than being held whole."""
         return self.store.streaming
+
+    def hidden_appearance(self, hidden: np.ndarray | None = None) -> SampleSet:
+        """A view of this set (the same windows, read through the same store) in which the appearance columns
+        of the windows where `hidden` (W,) is True (None: every window) read as unknown, all 0: eval's
+        `--hide-appearance`, the classical models' training dropout."""
+        chosen = np.ones(len(self.windows), bool) if hidden is None else np.asarray(hidden, dtype=bool)
+        if chosen.shape != (len(self.windows),):
+            raise ValueError(f"hidden must be ({len(self.windows)},) booleans, not of shape {chosen.shape}")
+        view = copy.copy(self)
+        view.hidden = chosen if self.hidden is None else chosen | self.hidden
+        view._epoch_hidden = None
+        return view
+
+    def _hidden_at(self, indices: Sequence[int]) -> np.ndarray | None:
+        """(B,) whether each window of `indices` has its appearance hidden, or None when none is."""
+        masks = [mask for mask in (self.hidden, self._epoch_hidden) if mask is not None]
+        if not self.appearance_width or not masks:
+            return None
+        return np.logical_or.reduce([mask[np.asarray(indices, dtype=np.int64)] for mask in masks])
+
+    def window_appearance(self, index: int) -> np.ndarray:
+        """The appearance columns (T, width) float32 of window `index`'s observed frames (0 where hidden)."""
+        window = self.windows[index]
+        rows = self.track(window).pedestrian[window.start : window.stop]
+        columns = rows[:, rows.shape[1] - self.appearance_width :].copy()
+        hidden = self._hidden_at([index])
+        if hidden is not None and hidden[0]:
+            columns[:] = 0.0
+        return columns
 
     def track(self, window: Window) -> TrackSamples:
         """The samples of the track a window lies on (read from the cache when streaming)."""
@@ -329,8 +386,12 @@ class SampleSet:
             mask[b, frame_of_row, slot] = True
         observed = np.stack(observed)
         aux = np.stack(aux)
+        pedestrian = np.stack(pedestrian)
+        hidden = self._hidden_at(indices)
+        if hidden is not None and hidden.any():
+            pedestrian[hidden, :, pedestrian.shape[-1] - self.appearance_width :] = 0.0
         return {
-            "pedestrian": torch.from_numpy(np.stack(pedestrian)),  # (B, T, Dp)
+            "pedestrian": torch.from_numpy(pedestrian),  # (B, T, Dp)
             "context": torch.from_numpy(np.stack(context)),  # (B, T, Dc)
             "objects": torch.from_numpy(objects),  # (B, T, N, Do)
             "spatial": torch.from_numpy(spatial),  # (B, T, N, 8)
@@ -356,14 +417,18 @@ class SampleSet:
             yield self.batch(order[begin : begin + batch_size])
 
     def order(self, shuffle: bool = False, rng: np.random.Generator | None = None) -> np.ndarray:
-        """The window indices `batches` visits: in order, or shuffled with `rng` (streaming: by chunks of videos)."""
+        """The window indices `batches` visits: in order, or shuffled with `rng` (streaming: by chunks of videos).
+        A shuffled order (a training epoch) also draws the epoch's appearance dropout (see the class)."""
         order = np.arange(len(self.windows))
+        self._epoch_hidden = None
         if shuffle:
             rng = rng or np.random.default_rng(0)
             if self.streaming:
                 order = self._chunked_order(rng)
             else:
                 rng.shuffle(order)
+            if self.appearance_width and self.appearance_dropout > 0:
+                self._epoch_hidden = rng.random(len(self.windows)) < self.appearance_dropout
         return order
 
     def _chunked_order(self, rng: np.random.Generator) -> np.ndarray:
