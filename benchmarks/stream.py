@@ -10,7 +10,11 @@ Variants, measured interleaved in rounds so that the machine's load falls on all
 - `window`: the naive exact alternative, `GraphIntentModel.forward` on each pedestrian's last T frames
   every frame (what an online user without recurrent state would run);
 - `onnx:NAME`, for each `--onnx FILE`: a step exported earlier (`stipgraph export --format onnx`, say
-  by another commit) of the same network and stride, fed the same frames: an A/B measured side by side.
+  by another commit) of the same network and stride, fed the same frames: an A/B measured side by side;
+- `VARIANT+GROUP`, with `--appearance GROUP` (orientation or all): each step variant of a network whose
+  pedestrian input also has the group's appearance columns (`stipgraph train --appearance`), each frame
+  built from its pedestrians' `Pedestrian(..., orientation=...)` the way `OnlinePredictor.update` does, that
+  conversion timed with the step; `appearance_overhead` is its p50 over the plain variant's.
 `latency_ms` is the `--report` variant. The network has random weights (latency does not depend on
 them) unless `--checkpoint RUN` names a trained run; its dims are JAAD geometry mode's.
 """
@@ -33,18 +37,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from machine import cpu_model  # noqa: E402
 
-from stipgraph.graphmodel.settings.model import ModelConfig, settable_fields  # noqa: E402
 from stipgraph.graphmodel.models.graph import GraphIntentModel  # noqa: E402
 from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
+from stipgraph.graphmodel.settings.config import APPEARANCE_CHOICES  # noqa: E402
+from stipgraph.graphmodel.settings.model import ModelConfig, settable_fields  # noqa: E402
 from stipgraph.graphmodel.settings.recipes import recipe_settings  # noqa: E402
+from stipgraph.graphmodel.tasks.appearance import appearance_columns, appearance_width  # noqa: E402
+from stipgraph.online.inputs import ORIENTATIONS, Pedestrian, pedestrian_flags  # noqa: E402
 from stipgraph.online.runtime import OnnxRuntimeStep  # noqa: E402
 
 DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
 """JAAD geometry mode's pedestrian, context and object feature widths."""
 VARIANTS = ("eager", "torchscript", "onnxruntime", "window")
+STEP_VARIANTS = ("eager", "torchscript", "onnxruntime")
+"""The variants that run the online step, which `--appearance` times again with the appearance columns."""
 
 
-def build(args: argparse.Namespace) -> GraphIntentModel:
+def build(args: argparse.Namespace, extra: int = 0) -> GraphIntentModel:
+    """The network timed: a trained run's, or random weights of the recipe's (`extra` more pedestrian inputs)."""
     if args.checkpoint:
         from stipgraph.graphmodel.training import rundir
 
@@ -58,7 +68,8 @@ def build(args: argparse.Namespace) -> GraphIntentModel:
                     if name in settable}
     given = {"hidden_size": args.hidden, "edge_dim": args.edge, "box_motion": args.box_motion or None}
     architecture.update({name: value for name, value in given.items() if value is not None})
-    config = ModelConfig(**DIMS, **architecture, horizon_frames=args.horizon)
+    dims = dict(DIMS, pedestrian_dim=DIMS["pedestrian_dim"] + extra)
+    config = ModelConfig(**dims, **architecture, horizon_frames=args.horizon)
     return GraphIntentModel(config).eval()
 
 
@@ -79,7 +90,11 @@ class Runner:
 
     def __init__(self, variant: str, model: GraphIntentModel, count: int, args: argparse.Namespace,
                  sessions: dict[str, OnnxRuntimeStep]):
+        variant, _, group = variant.partition("+")
         self.variant, self.model, self.count = variant, model, count
+        self.groups = APPEARANCE_CHOICES[group] if group else ()
+        self.pedestrians = [Pedestrian(str(i), (0.0, 0.0, 1.0, 1.0), orientation=ORIENTATIONS[i % 4] if i % 3 else None)
+                            for i in range(count)]  # a third of them unknown
         generator = torch.Generator().manual_seed(count)
         self.frames = [frame(count, args.objects, model.config, generator) for _ in range(8)]
         self.tick = 0
@@ -105,9 +120,10 @@ class Runner:
                       "this network and --stride)", file=sys.stderr)
                 raise SystemExit(2) from None
         if variant == "onnxruntime":  # one export serves every pedestrian count: its P axis is dynamic
-            if variant not in sessions:
-                sessions[variant] = OnnxRuntimeStep(self.online, threads=args.threads)
-            self.function = sessions[variant]
+            key = f"{variant}+{group}" if group else variant
+            if key not in sessions:
+                sessions[key] = OnnxRuntimeStep(self.online, threads=args.threads)
+            self.function = sessions[key]
         if variant == "torchscript":
             with warnings.catch_warnings(), torch.inference_mode():
                 warnings.simplefilter("ignore")
@@ -117,6 +133,10 @@ class Runner:
     def _inputs(self) -> tuple[torch.Tensor, ...]:
         values = dict(self.frames[self.tick % len(self.frames)], row=self.rows, state=self.state,
                       box_history=self.history)
+        if self.groups:  # the predictor's conversion: the pedestrians' flags as columns beside their features
+            columns = appearance_columns(pedestrian_flags(self.pedestrians, self.groups, self.tick))
+            width = columns.shape[1]
+            values["pedestrian"] = torch.cat([values["pedestrian"][:, :-width], torch.from_numpy(columns)], dim=1)
         return tuple(values[name] for name in self.online.input_names)
 
     def step(self) -> None:
@@ -175,20 +195,28 @@ def main() -> None:
                         help="also time this exported step (stipgraph export --format onnx, e.g. by another commit) "
                              "of the same network (--checkpoint the run it came from) and stride, as variant "
                              "onnx:NAME in the same rounds (repeatable)")
+    parser.add_argument("--appearance", choices=("orientation", "all"), default=None,
+                        help="also time every step variant of a network reading this appearance group, as "
+                             "VARIANT+GROUP (random weights only)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    if args.appearance and args.checkpoint:
+        parser.error("--appearance times networks of random weights; drop --checkpoint")
     args.onnx_files = {f"onnx:{Path(name).name}": Path(name) for name in args.onnx}
     if len(args.onnx_files) != len(args.onnx):
         parser.error("--onnx files need distinct names")
     for path in args.onnx_files.values():
         if not path.is_file():
             parser.error(f"--onnx {path}: no such file")
-    variants = list(args.variants) + list(args.onnx_files)
+    widened = [f"{variant}+{args.appearance}" for variant in args.variants
+               if args.appearance and variant in STEP_VARIANTS]
+    variants = list(args.variants) + list(args.onnx_files) + widened
     torch.set_num_threads(args.threads)
     model = build(args)
+    wide_model = build(args, appearance_width(APPEARANCE_CHOICES[args.appearance])) if widened else None
     load_before = os.getloadavg()
     sessions: dict[str, OnnxRuntimeStep] = {}
-    runners = {(variant, count): Runner(variant, model, count, args, sessions)
+    runners = {(variant, count): Runner(variant, wide_model if "+" in variant else model, count, args, sessions)
                for count in args.pedestrians for variant in variants}
     times: dict[tuple[str, int], tuple[list[float], list[float]]] = {key: ([], []) for key in runners}
     started = time.perf_counter()
@@ -207,17 +235,23 @@ def main() -> None:
     config = model.config
     chains = runners[next(iter(runners))].online.chains if hasattr(runners[next(iter(runners))], "online") else None
     report = results.get(args.report) or results[args.variants[0]]
+    overhead = {variant: {count: round(value["p50"] / results[variant.partition("+")[0]][count]["p50"], 4)
+                          for count, value in results[variant].items()} for variant in widened}
     print(json.dumps({
         "latency_ms": {count: {"p50": value["p50"], "p99": value["p99"]} for count, value in report.items()},
         "reported_variant": args.report if args.report in results else args.variants[0],
         "variants": results,
         "target": {"pedestrians": 10, "p50_ms": 1.0, "met": bool(report.get("10", {}).get("p50", 1e9) <= 1.0)},
+        **({"appearance_overhead": overhead,
+            "appearance_target": {"pedestrians": 10, "max_ratio": 1.05,
+                                  "met": all(ratios.get("10", 0.0) <= 1.05 for ratios in overhead.values())}}
+           if widened else {}),
         "settings": {"hidden_size": config.hidden_size, "edge_dim": config.edge_dim, "graph_layers": config.graph_layers,
                      "obs_frames": args.obs, "horizon_frames": config.horizon_frames, "stride": args.stride,
                      "chains_per_pedestrian": chains, "objects_per_pedestrian": args.objects,
                      "box_motion": config.box_motion, "ego_motion": config.ego_motion,
                      "future_head": config.future_head, "pedestrian_skip": config.pedestrian_skip,
-                     "recipe": None if args.checkpoint else args.recipe, "model": config.model, "threads": torch.get_num_threads(),
+                     "recipe": None if args.checkpoint else args.recipe, "appearance": args.appearance, "model": config.model, "threads": torch.get_num_threads(),
                      "checkpoint": args.checkpoint, "steps_per_point": args.steps * args.rounds},
         "machine": {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "torch": torch.__version__,
                     "onnxruntime": _version("onnxruntime"),

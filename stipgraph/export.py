@@ -10,6 +10,9 @@ int64 (the pedestrian's row: 0 at its first frame), `state` (P, C, G, H) float32
 motion, `box_history` (P, L, 8); its outputs `future_logits` (P, K), `complete` (P,) bool,
 `next_state` (and `next_box_history`). The number of pedestrians P and of object slots N may be any number
 of at least 1: a frame without pedestrians has nothing to run (onnxruntime aborts on an empty batch).
+A run trained with `--appearance` reads its pedestrian rows with the appearance columns last (per group,
+the flags with unknown as 0, then a known column; `appearance_columns` in the result names them), and
+the example gives them as flags, some pedestrians unknown.
 """
 
 from __future__ import annotations
@@ -22,9 +25,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from stipgraph.cache.schema import APPEARANCE_GROUPS
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.training import rundir
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
+from stipgraph.graphmodel.tasks.appearance import appearance_columns, appearance_width, column_names
+from stipgraph.graphmodel.training import rundir
 from stipgraph.io import atomic_path, check_not_overwriting, write_atomic
 
 FORMATS = ("torchscript", "onnx")
@@ -56,8 +61,21 @@ def online_step(checkpoint: Path, stride: int = 1) -> tuple[OnlineGraphStep, run
 
 def example_inputs(step: OnlineGraphStep, run: rundir.LoadedRun, count: int = EXAMPLE_PEDESTRIANS,
                    seed: int = 0) -> dict[str, torch.Tensor]:
-    """Seeded example inputs of `count` pedestrians with the run's object slots, in `step.input_names` order."""
-    return step.example_inputs(count, max(int(run.config.get("max_objects") or 1), 1), seed)
+    """Seeded example inputs of `count` pedestrians with the run's object slots, in `step.input_names` order; the
+    appearance columns of a run that reads them hold flags (one orientation each, every third pedestrian unknown)."""
+    inputs = step.example_inputs(count, max(int(run.config.get("max_objects") or 1), 1), seed)
+    groups = tuple(getattr(run.train, "appearance_groups", ()))
+    if groups:
+        rng = np.random.default_rng(seed)
+        flags = []
+        for group in groups:
+            width = len(APPEARANCE_GROUPS[group])
+            values = (np.eye(width, dtype=np.int8)[rng.integers(0, width, count)] if group == "orientation"
+                      else rng.integers(0, 2, (count, width)).astype(np.int8))
+            values[2::3] = -1
+            flags.append(values)
+        inputs["pedestrian"][:, -appearance_width(groups):] = torch.from_numpy(appearance_columns(flags))
+    return inputs
 
 
 def _torchscript(step: OnlineGraphStep, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
@@ -112,5 +130,7 @@ def export(checkpoint: Path, format: str, out: Path, stride: int = 1) -> dict[st
     arrays.update({name: value.numpy() for name, value in zip(step.output_names, outputs)})
     example = example_path(out)
     write_atomic(example, lambda handle: np.savez(handle, **arrays))
+    groups = tuple(getattr(run.train, "appearance_groups", ()))
     return {"file": out, "example": example, "inputs": step.input_names, "outputs": step.output_names,
-            "chains": step.chains, "obs_frames": step.obs_frames, "horizon": run.horizon}
+            "chains": step.chains, "obs_frames": step.obs_frames, "horizon": run.horizon,
+            "appearance": getattr(run.train, "appearance", "none"), "appearance_columns": list(column_names(groups))}

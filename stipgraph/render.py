@@ -7,7 +7,9 @@ The forecasts come from `OnlinePredictor` fed the annotated boxes frame by frame
 needs only them; visual mode also the decoded frames), so every box shows what the model would
 have said online at that frame. Colour: green (probability 0) through yellow to red (1), of the
 probability at the end of the horizon; a thin box while fewer than T frames of the track were
-seen; grey before the first forecast.
+seen; grey before the first forecast. A box whose orientation the annotations give (JAAD's appearance
+file) carries a white mark of it below its top edge, the orientation the predictor was given: an arrow
+pointing left or right, a filled dot for front (facing the camera), a ring for back.
 """
 
 from __future__ import annotations
@@ -23,18 +25,21 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from stipgraph.cache.schema import APPEARANCE_FIELDS, ORIENTATION_FIELDS
 from stipgraph.datasets import jaad
 from stipgraph.datasets.records import Video
 from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
 from stipgraph.extract.video import iter_frames, probe_video
 from stipgraph.online import FrameObject, OnlinePredictor, Pedestrian, Prediction
+from stipgraph.online.inputs import ORIENTATIONS
 
 BLANK_GREY = 48
 """Grey level of the blank canvas drawn when a dataset has no video."""
 BAR_HEIGHT = 14
 """Pixels of the forecast bar drawn above each box."""
 GREY = (160, 160, 160)
+WHITE = (255, 255, 255)
 
 
 def probability_colour(probability: float) -> tuple[int, int, int]:
@@ -43,10 +48,27 @@ def probability_colour(probability: float) -> tuple[int, int, int]:
     return (int(round(255 * min(1.0, 2 * p))), int(round(255 * min(1.0, 2 * (1 - p)))), 0)
 
 
-def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | None) -> None:
-    """Draw one pedestrian's box and forecast bar into `image` (H, W, 3) RGB uint8, in place."""
+def draw_orientation(image: np.ndarray, box: tuple[int, int, int, int], orientation: str) -> None:
+    """Mark a box's orientation (one of ORIENTATIONS) in white just below its top edge, in place."""
+    x1, y1, x2, y2 = box
+    size = int(np.clip(min(x2 - x1, y2 - y1) // 3, 2, 12))
+    centre = ((x1 + x2) // 2, y1 + size + 2)
+    if orientation in ("left", "right"):
+        sign = -1 if orientation == "left" else 1
+        cv2.arrowedLine(image, (centre[0] - sign * size, centre[1]), (centre[0] + sign * size, centre[1]), WHITE, 1,
+                        tipLength=0.5)
+    else:
+        cv2.circle(image, centre, max(size // 2, 1), WHITE, -1 if orientation == "front" else 1)
+
+
+def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | None,
+                  orientation: str | None = None) -> None:
+    """Draw one pedestrian's box and forecast bar into `image` (H, W, 3) RGB uint8, in place; with an
+    `orientation` (front, back, left, right), its mark too."""
     height, width = image.shape[:2]
     x1, y1, x2, y2 = (int(round(v)) for v in np.clip(np.asarray(box, np.float64), 0, [width - 1, height - 1] * 2))
+    if orientation is not None:
+        draw_orientation(image, (x1, y1, x2, y2), orientation)
     if forecast is None:
         cv2.rectangle(image, (x1, y1), (x2, y2), GREY, 1)
         return
@@ -89,14 +111,38 @@ def clip_source(annotations: Path, clip: Path | None) -> Source:
     return Source(jaad.read_annotation_file(annotations), None if clip is None else Path(clip))
 
 
+def box_appearance(track, row: int) -> tuple[tuple[int, ...] | None, dict[str, int] | None]:
+    """(orientation flags, appearance flags by name) of one annotated box, each None where unknown (the box has
+    no appearance record), as `Pedestrian` takes them."""
+    flags = track.appearance or {}
+    found = []
+    for names in (ORIENTATION_FIELDS, APPEARANCE_FIELDS):
+        values = [int(flags[name][row]) for name in names if name in flags]
+        found.append(values if len(values) == len(names) and min(values) >= 0 else None)
+    orientation, appearance = found
+    return (None if orientation is None else tuple(orientation),
+            None if appearance is None else dict(zip(APPEARANCE_FIELDS, appearance)))
+
+
+def orientation_word(orientation: tuple[int, ...] | None) -> str | None:
+    """The one orientation (ORIENTATIONS) four flags set, or None (unknown, none set, or more than one)."""
+    if orientation is None or sum(orientation) != 1:
+        return None
+    return ORIENTATIONS[list(orientation).index(1)]
+
+
 def frame_objects(video: Video) -> dict[int, tuple[list[Pedestrian], list[FrameObject], list[bool]]]:
-    """Frame -> its person boxes (and whether each is on this video's own camera) and other objects."""
+    """Frame -> its person boxes (with their annotated orientation and appearance flags, where known, and
+    whether each is on this video's own camera) and other objects."""
     by_frame: dict[int, tuple[list[Pedestrian], list[FrameObject], list[bool]]] = {}
     for track in video.tracks:
         offset = float((track.attributes or {}).get("x_offset", 0) or 0)
-        for frame, box, occlusion in zip(np.asarray(track.frames).tolist(), track.boxes, track.occlusion):
+        for row, (frame, box, occlusion) in enumerate(zip(np.asarray(track.frames).tolist(), track.boxes,
+                                                          track.occlusion)):
             pedestrians, _, own = by_frame.setdefault(int(frame), ([], [], []))
-            pedestrians.append(Pedestrian(track.track_id, box.tolist(), int(occlusion), offset))
+            orientation, appearance = box_appearance(track, row)
+            pedestrians.append(Pedestrian(track.track_id, box.tolist(), int(occlusion), offset, orientation,
+                                          appearance))
             own.append(offset == 0)
     for obj in video.objects:
         offset = float((obj.attributes or {}).get("x_offset", 0) or 0)
@@ -154,7 +200,8 @@ def render(source: Source, checkpoint: Path, out: Path, progress: bool = True,
                 image = np.full((video.height, video.width, 3), BLANK_GREY, np.uint8) if rgb is None else rgb.copy()
                 for pedestrian, on_view in zip(pedestrians, own):
                     if on_view:
-                        draw_forecast(image, np.asarray(pedestrian.box), forecasts.get(pedestrian.track_id))
+                        draw_forecast(image, np.asarray(pedestrian.box), forecasts.get(pedestrian.track_id),
+                                      orientation_word(pedestrian.orientation))
                         drawn += 1
                 writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         finally:

@@ -79,3 +79,6 @@ def export_command(checkpoint: Path, format_: str, out: Path, stride: int) -> No
     click.echo(f"online step ({result['chains']} chains per pedestrian, horizon {result['horizon']}) written to "
                f"{result['file']}; inputs {', '.join(result['inputs'])}; outputs {', '.join(result['outputs'])}; "
                f"example {result['example']}")
+    if result["appearance_columns"]:
+        click.echo(f"its pedestrian input ends with the appearance columns {', '.join(result['appearance_columns'])} "
+                   "(flags, unknown as 0, then known)")

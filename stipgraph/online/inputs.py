@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from stipgraph.cache.schema import APPEARANCE_FIELDS, APPEARANCE_GROUPS, ORIENTATION_FIELDS
 from stipgraph.errors import InputError
 
 
@@ -18,13 +19,18 @@ from stipgraph.errors import InputError
 class Pedestrian:
     """One tracked pedestrian in one frame: a track id the tracker keeps, a box x1, y1, x2, y2 in pixels
     (clipped to the image, and left out when entirely outside it, as the dataset readers take annotations), its occlusion (0 none, 1 part,
-    2 full; trackers without one leave 0) and, for STIP's side cameras, the x offset of its camera
-    on the joint canvas (geometry mode)."""
+    2 full; trackers without one leave 0), for STIP's side cameras, the x offset of its camera
+    on the joint canvas (geometry mode), and what a crop encoder or pose estimator saw of it, read by
+    runs trained with `--appearance`: `orientation` ("front", "back", "left", "right", or the four flags
+    pose_front, pose_back, pose_left, pose_right as 0/1) and `appearance` (flag name -> 0/1 for every
+    name of `APPEARANCE_FIELDS`), each unknown when None (as for a box without an appearance record)."""
 
     track_id: str
     box: Sequence[float]
     occlusion: int = 0
     x_offset: float = 0.0
+    orientation: str | Sequence[int] | None = None
+    appearance: Mapping[str, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +155,74 @@ def check_pedestrians(pedestrians: Any, frame: int, width: int, height: int) -> 
         if box is not None:
             kept.append((pedestrian, box))
     return kept
+
+
+ORIENTATIONS = tuple(name.removeprefix("pose_") for name in ORIENTATION_FIELDS)
+"""The words `Pedestrian.orientation` may be: front, back, left, right (one flag of ORIENTATION_FIELDS set)."""
+_ORIENTATION_ROWS = {word: (np.asarray(ORIENTATIONS) == word).astype(np.int8) for word in ORIENTATIONS}
+_UNKNOWN_ORIENTATION = np.full(len(ORIENTATION_FIELDS), -1, dtype=np.int8)
+_UNKNOWN_APPEARANCE = np.full(len(APPEARANCE_FIELDS), -1, dtype=np.int8)
+for _row in (*_ORIENTATION_ROWS.values(), _UNKNOWN_ORIENTATION, _UNKNOWN_APPEARANCE):
+    _row.setflags(write=False)
+
+
+def _binary_flags(values: Sequence[int], names: Sequence[str], what: str, record: str) -> np.ndarray:
+    """Flags as int8 (len(names),), each 0 or 1 (True/False too), else an InputError naming the record."""
+    flags = []
+    for name, value in zip(names, values):
+        if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, np.integer)) and value in (0, 1)):
+            flags.append(int(value))
+        else:
+            raise InputError(f"{what} {name} is {value!r}, not 0 or 1", record=record)
+    return np.asarray(flags, dtype=np.int8)
+
+
+def orientation_flags(orientation: str | Sequence[int] | None, record: str) -> np.ndarray:
+    """`Pedestrian.orientation` as the cache stores it: (4,) int8 flags in ORIENTATION_FIELDS order, -1 when None
+    (read-only: a shared row)."""
+    if orientation is None:
+        return _UNKNOWN_ORIENTATION
+    if isinstance(orientation, str):
+        if orientation not in _ORIENTATION_ROWS:
+            raise InputError(f"orientation {orientation!r} is not one of {', '.join(ORIENTATIONS)} "
+                             "(or four 0/1 flags)", record=record)
+        return _ORIENTATION_ROWS[orientation]
+    values = list(orientation) if isinstance(orientation, (Sequence, np.ndarray)) else None
+    if values is None or len(values) != len(ORIENTATION_FIELDS):
+        raise InputError(f"orientation {orientation!r} is not a word ({', '.join(ORIENTATIONS)}) nor four 0/1 "
+                         f"flags {', '.join(ORIENTATION_FIELDS)}", record=record)
+    return _binary_flags(values, ORIENTATION_FIELDS, "orientation", record)
+
+
+def appearance_flags(appearance: Mapping[str, int] | None, record: str) -> np.ndarray:
+    """`Pedestrian.appearance` as the cache stores it: (20,) int8 flags in APPEARANCE_FIELDS order, -1 when None;
+    a mapping must name every flag (a box is all known or all unknown), and only those."""
+    if appearance is None:
+        return _UNKNOWN_APPEARANCE
+    if not isinstance(appearance, Mapping):
+        raise InputError(f"appearance {appearance!r} is not a mapping of flag name -> 0/1", record=record)
+    missing = [name for name in APPEARANCE_FIELDS if name not in appearance]
+    unknown = sorted(str(name) for name in appearance if name not in APPEARANCE_FIELDS)
+    if missing or unknown:
+        problems = ([f"lacks {', '.join(missing)}"] if missing else []) + \
+                   ([f"has unknown names {', '.join(unknown)}"] if unknown else [])
+        raise InputError(f"appearance {' and '.join(problems)} (it needs every flag of "
+                         f"{', '.join(APPEARANCE_FIELDS)})", record=record)
+    return _binary_flags([appearance[name] for name in APPEARANCE_FIELDS], APPEARANCE_FIELDS, "appearance", record)
+
+
+GROUP_FLAGS = {"orientation": lambda p, record: orientation_flags(p.orientation, record),
+               "appearance": lambda p, record: appearance_flags(p.appearance, record)}
+"""Group name (APPEARANCE_GROUPS) -> the flags of one `Pedestrian` for it."""
+
+
+def pedestrian_flags(pedestrians: Sequence[Pedestrian], groups: Sequence[str], frame: int) -> list[np.ndarray]:
+    """Per group of `groups`, the flags of every pedestrian: (P, F) int8, -1 where unknown, as the cache holds them."""
+    out = []
+    for group in groups:
+        rows = [GROUP_FLAGS[group](p, f"frame {frame} pedestrian {p.track_id!r}") for p in pedestrians]
+        out.append(np.stack(rows) if rows else np.zeros((0, len(APPEARANCE_GROUPS[group])), np.int8))
+    return out
 
 
 def check_objects(objects: Any, frame: int, width: int, height: int,

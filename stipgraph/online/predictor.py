@@ -5,11 +5,14 @@ there: features come from stage one's own functions over the history kept (`onli
 `online.visual`), and a recurrent graph or concat model runs its online step
 (`graphmodel.models.online`: per track, staggered GRU chains, one per window start, advanced in
 one batched pass per frame). Other models (temporal=false, gru_boxes, cnn1d, the classical
-estimators) score a buffer of each track's last T feature rows with the run's own predictor.
+estimators) score a buffer of each track's last T feature rows with the run's own predictor. A run
+trained with `--appearance` also reads each pedestrian's orientation (and appearance flags), given on
+`Pedestrian`, unknown where left out, as the same columns `eval` appends (`tasks.appearance`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -22,10 +25,11 @@ import torch
 from stipgraph.cache.reader import open_cache
 from stipgraph.cache.spatial import context_spatial_vectors
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.training import rundir
-from stipgraph.graphmodel.scoring.calibrate import apply_temperature
 from stipgraph.graphmodel.evaluation.evaluate import current_calibration
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
+from stipgraph.graphmodel.scoring.calibrate import apply_temperature
+from stipgraph.graphmodel.tasks.appearance import appearance_columns
+from stipgraph.graphmodel.training import rundir
 from stipgraph.online.geometry import GeometryFeatures
 from stipgraph.online.inputs import (
     FrameFeatures,
@@ -35,6 +39,7 @@ from stipgraph.online.inputs import (
     check_frame_number,
     check_image_size,
     is_integer,
+    pedestrian_flags,
 )
 from stipgraph.online.runtime import OnnxRuntimeStep
 from stipgraph.online.window import WindowBuffer
@@ -95,6 +100,7 @@ class OnlinePredictor:
                                  path=run.run_dir)
             self.temperature = float(record["temperature"])
         self.max_objects = max(int(run.config.get("max_objects") or 1), 1)
+        self.appearance = tuple(getattr(run.train, "appearance_groups", ()))  # groups the run's pedestrian node reads
         self.device = torch.device(device)
         network = run.network
         self.step = OnlineGraphStep(network, self.obs_frames, stride).to(self.device) \
@@ -109,7 +115,7 @@ class OnlinePredictor:
                 raise InputError(f"the onnxruntime step runs on the CPU, not {self.device}")
             self._run_step = OnnxRuntimeStep(self.step)
         self.buffer = None if self.step is not None else WindowBuffer(run, self.obs_frames, self.max_objects,
-                                                                       width, height)
+                                                                       width, height, self.appearance)
         self.tracks: dict[str, TrackState] = {}
         self._free: list[int] = []
         self._capacity = 0
@@ -195,11 +201,15 @@ class OnlinePredictor:
         """
         frame = check_frame_number(frame, self.last_frame)
         checked = self.features.check(frame, pedestrians, objects, context, image)
+        flags = pedestrian_flags([p for p, _ in checked.pedestrians], self.appearance, frame)  # before any change
         present = {p.track_id for p, _ in checked.pedestrians}
         unseen = {track_id: frame - state.last_frame - (track_id in present) for track_id, state in self.tracks.items()}
         for track_id in [track_id for track_id, frames in unseen.items() if frames > self.patience]:
             self._drop(track_id)  # unseen for more than `patience` frames: gone (if back now, a new track)
         features = self.features.frame(checked)
+        if self.appearance:
+            columns = appearance_columns(flags).reshape(len(checked.pedestrians), -1)
+            features = dataclasses.replace(features, pedestrian=np.concatenate([features.pedestrian, columns], axis=1))
         self.last_frame = frame
         ids = [p.track_id for p, _ in checked.pedestrians]
         for track_id in ids:

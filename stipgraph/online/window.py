@@ -11,23 +11,28 @@ from collections.abc import Sequence
 import numpy as np
 
 from stipgraph.cache.spatial import context_spatial_vectors
-from stipgraph.graphmodel.training.rundir import LoadedRun
+from stipgraph.graphmodel.tasks.appearance import appearance_width
 from stipgraph.graphmodel.tasks.crossing_samples import SampleSet, TrackSamples
+from stipgraph.graphmodel.training.rundir import LoadedRun
 from stipgraph.online.inputs import FrameFeatures
 from stipgraph.protocols import AUX_NAMES
 
 
 class WindowBuffer:
     """The last `obs_frames` feature rows of every live track; `predict` scores one window per track: its
-    last T rows, or every row so far before T were seen."""
+    last T rows, or every row so far before T were seen. Rows end with the columns of the `appearance` groups
+    the run reads."""
 
-    def __init__(self, run: LoadedRun, obs_frames: int, max_objects: int, width: int, height: int):
+    def __init__(self, run: LoadedRun, obs_frames: int, max_objects: int, width: int, height: int,
+                 appearance: Sequence[str] = ()):
         self.run = run
         self.obs_frames = int(obs_frames)
         self.max_objects = int(max_objects)
         self.width, self.height = int(width), int(height)
         cache = run.config["cache"]
-        self.dims = {"pedestrian": int(cache["pedestrian_dim"]), "context": int(cache["context_dim"]),
+        self.appearance = tuple(appearance)
+        self.dims = {"pedestrian": int(cache["pedestrian_dim"]) + appearance_width(self.appearance),
+                     "context": int(cache["context_dim"]),
                      "objects": int(cache["object_dim"])}
         self.n_object_classes = int(run.config["model"].get("n_object_classes", 0) or 0)
         self.rows: dict[str, deque] = {}
@@ -67,6 +72,6 @@ class WindowBuffer:
         for length in np.unique(lengths):  # a batch holds windows of one length
             members = np.flatnonzero(lengths == length)
             samples = SampleSet.from_tracks([self._samples(track_ids[i]) for i in members], self.run.train.protocol,
-                                            self.dims, self.max_objects, self.n_object_classes)
+                                            self.dims, self.max_objects, self.n_object_classes, self.appearance)
             logits[members] = self.run.predict(samples, horizon)["future_logits"][:, :horizon]
         return logits, lengths == self.obs_frames
