@@ -19,6 +19,7 @@ from stipgraph.cache.reader import open_cache
 from stipgraph.cache.schema import APPEARANCE_FIELDS, ORIENTATION_FIELDS
 from stipgraph.cli import main
 from stipgraph.datasets import synth
+from stipgraph.errors import InputError
 from stipgraph.extract.config import FeaturesConfig
 from stipgraph.extract.run import run_features
 from stipgraph.graphmodel.models import classical
@@ -254,3 +255,32 @@ def test_from_cv_carries_the_appearance(tmp_path):
     config = train_config_from_cv(path, cache=tmp_path / "x.h5", out=tmp_path / "final")
     assert (config.appearance, config.appearance_dropout, config.train_splits) == ("orientation", 0.2,
                                                                                    ("train", "val"))
+
+
+def test_runs_and_cvs_recorded_before_the_setting_resume(tiny_cache, tmp_path):
+    """A last.pt or cv record written before `appearance` existed ran as its default: resuming it is no change."""
+    from stipgraph.graphmodel.experiments import cv as cross_validation
+    from stipgraph.graphmodel.settings.config import CVConfig
+    from stipgraph.graphmodel.training import train
+
+    run_dir = train_run(tiny_cache, tmp_path / "run", model="gru_boxes")
+    last = torch.load(run_dir / "last.pt", weights_only=False)
+    for key in ("appearance", "appearance_dropout"):
+        del last["config"]["train"][key]
+    torch.save(last, run_dir / "last.pt")
+    summary = train.run(train_config(cache=tiny_cache, out=run_dir, model="gru_boxes", obs_frames=OBS,
+                                     horizon_frames=HORIZON, epochs=1, batch_size=32, hidden_size=16, edge_dim=8, num_threads=1,
+                                     progress=False, resume=True))
+    assert summary["resumed_from"] == 1
+    settings = train_config(cache=tiny_cache, out=tmp_path / "folds", model="boosted").resolved()
+    config = CVConfig(train=settings, json_out=tmp_path / "cv.json", out=tmp_path / "folds")
+    identity = {**cross_validation._identity(config, settings), "cache": {}}
+    older = json.loads(json.dumps(identity))
+    del older["train"]["appearance"], older["train"]["appearance_dropout"]
+    (tmp_path / "folds" / "r0_f0").mkdir(parents=True)
+    (tmp_path / "folds" / "r0_f0" / "oof.npz").write_bytes(b"")  # a finished fold
+    (tmp_path / "folds" / "cv_config.json").write_text(json.dumps(older))
+    assert cross_validation._open_folder(config, identity) == tmp_path / "folds"
+    other = dict(identity, train=dict(identity["train"], appearance="orientation"))
+    with pytest.raises(InputError, match="other options"):
+        cross_validation._open_folder(config, other)

@@ -37,7 +37,14 @@ from stipgraph.errors import InputError, reason
 from stipgraph.graphmodel.training import distributed, rundir, train
 from stipgraph.graphmodel.scoring.bootstrap import combine, metric_replicates, summarise
 from stipgraph.graphmodel.scoring.calibrate import RELIABILITY_BINS, apply_temperature, calibration_record, reliability_bins
-from stipgraph.graphmodel.settings.config import LABELLED_SPLITS, RUNTIME, CVConfig, TrainConfig, fields_with
+from stipgraph.graphmodel.settings.config import (
+    LABELLED_SPLITS,
+    RUNTIME,
+    CVConfig,
+    TrainConfig,
+    fields_with,
+    with_new_defaults,
+)
 from stipgraph.io import canonical_json, write_atomic, write_json_atomic
 
 CV_CONFIG_FILE = "cv_config.json"
@@ -83,6 +90,10 @@ def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
             stored = json.loads(record.read_text())
         except (OSError, ValueError) as error:
             raise InputError(f"unreadable cv record ({error}); remove the folder to start over", record) from None
+        if isinstance(stored, dict) and isinstance(stored.get("train"), dict):  # settings added since count as default
+            recorded = stored["train"]
+            filled = with_new_defaults(type(cfg.train), recorded)
+            stored = {**stored, "train": {k: v for k, v in filled.items() if k in recorded or k in identity["train"]}}
         if canonical_json(stored) == canonical_json(identity):
             return folder
         if _fold_folders(folder, finished=True):

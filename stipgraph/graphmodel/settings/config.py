@@ -95,6 +95,18 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return out
 
 
+def with_new_defaults(cls: type, stored: dict[str, Any]) -> dict[str, Any]:
+    """Settings a run or cv recorded (`config_to_dict`), with the fields of `cls` it lacks at their defaults: a
+    record written before a setting existed ran as its default does, so resuming it is not a change."""
+    missing = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in stored:
+            value = default_of(cls, f.name)
+            missing[f.name] = str(value) if isinstance(value, Path) else list(value) if isinstance(value, tuple) \
+                else value
+    return {**missing, **stored}
+
+
 def config_from_dict(cls: type[C], data: dict[str, Any]) -> C:
     """The inverse of `config_to_dict`; an unknown field is a ValueError naming it."""
     names = {f.name: f for f in dataclasses.fields(cls)}

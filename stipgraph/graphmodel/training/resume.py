@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.settings.config import RUNTIME, TrainConfig, fields_with
+from stipgraph.graphmodel.settings.config import RUNTIME, TrainConfig, fields_with, with_new_defaults
 from stipgraph.graphmodel.training import rundir
 
 LAST_FORMAT = 1
@@ -49,9 +49,11 @@ class ResumeState:
             raise InputError(f"not a resume state of this version (format {LAST_FORMAT})", path=path)
         return cls(**{name: last[name] for name in names})
 
-    def check_resumable(self, train_dict: dict[str, Any], identity: dict[str, Any], path: Path) -> None:
-        """Refuse a resume whose settings (all but the runtime ones) or cache differ from the interrupted run's."""
-        stored = self.config["train"]
+    def check_resumable(self, train_dict: dict[str, Any], identity: dict[str, Any], path: Path,
+                        config_class: type = TrainConfig) -> None:
+        """Refuse a resume whose settings (all but the runtime ones) or cache differ from the interrupted run's
+        (a setting `config_class` gained since that run started counts at its default)."""
+        stored = with_new_defaults(config_class, self.config["train"])
         runtime = set(fields_with(TrainConfig, RUNTIME))
         changed = sorted(key for key in set(stored) | set(train_dict)
                          if key not in runtime and stored.get(key) != train_dict.get(key))

@@ -349,7 +349,7 @@ def _set_up(spec: registry.ModelSpec, cfg: TrainConfig, context: distributed.Con
     data = load_data(spec, cfg)
     load_seconds = time.perf_counter() - started
     if last is not None:
-        last.check_resumable(asked.to_dict(), data.identity, Path(cfg.out) / LAST_FILE)
+        last.check_resumable(asked.to_dict(), data.identity, Path(cfg.out) / LAST_FILE, type(asked))
     if cfg.from_cv is not None and data.val is None:
         context.from_main(lambda: _check_cv_cache(cfg, data))
     model_cfg = model_config(spec, cfg, data.facts)
