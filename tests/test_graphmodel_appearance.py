@@ -193,11 +193,15 @@ def test_eval_hides_the_group_and_says_so(runs, tiny_cache, tmp_path, model):
     assert one["accuracy_mean"] != two["accuracy_mean"] or one["auc"] != two["auc"]
 
 
-def test_hidden_eval_of_a_run_without_appearance_is_one_line(tiny_cache, tmp_path):
+def test_hidden_eval_of_a_run_without_appearance_is_one_line_and_it_ensembles_with_one(runs, tiny_cache, tmp_path):
+    from stipgraph.graphmodel.evaluation.ensemble import run_ensemble
+
     run_dir = train_run(tiny_cache, tmp_path / "plain", model="gru_boxes")
     result = invoke("eval", "--cache", tiny_cache, "--checkpoint", run_dir, "--hide-appearance")
     assert result.exit_code == 2
     assert "reads no appearance flags" in result.output and len(result.output.strip().splitlines()) == 1
+    mixed = run_ensemble(tiny_cache, [run_dir, runs["graph"], runs["boosted_switching"]])
+    assert mixed["samples"] > 0 and mixed["auc"] is not None
 
 
 def test_none_with_or_without_dropout_trains_the_same_weights(tiny_cache, tmp_path):

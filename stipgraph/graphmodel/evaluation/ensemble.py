@@ -1,7 +1,8 @@
 """Several trained runs -> one prediction: the mean of their crossing probabilities, scored like `eval`.
 
 Members must be crossing-task runs sharing the protocol, subset, observed frames and window stride,
-and the cache they were trained on; the ensemble's horizon is at most the shortest member's. Nothing
+and the cache they were trained on (each reads its own appearance groups of the same windows); the
+ensemble's horizon is at most the shortest member's. Nothing
 is fitted: each member weighs the same, so no choice is made on the split being scored.
 """
 
@@ -58,14 +59,22 @@ def run_ensemble(cache: Path, checkpoints: Sequence[Path], split: str = "val", h
     with open_cache(cache) as opened:
         for member in members:
             check_cache_identity(opened, member, Path(cache))
-        samples = CROSSING.sample_set(opened, split, settings)
-    probabilities = [1.0 / (1.0 + np.exp(-np.asarray(member.predict(samples, horizon)["future_logits"])))
+        by_appearance = {}  # the same windows, with each member's appearance columns
+        for member in members:
+            choice = member.train.appearance
+            if choice not in by_appearance:
+                by_appearance[choice] = CROSSING.sample_set(opened, split, dataclasses.replace(settings,
+                                                                                               appearance=choice))
+    samples = by_appearance[first.train.appearance]
+    probabilities = [1.0 / (1.0 + np.exp(-np.asarray(member.predict(by_appearance[member.train.appearance],
+                                                                     horizon)["future_logits"])))
                      for member in members]
     result: dict[str, Any] = {"protocol": settings.protocol, "split": split, "horizon": horizon}
     result.update(split_metrics(settings.protocol, samples, np.mean(probabilities, axis=0)))
     result.update({"subset": settings.subset, "obs_frames": settings.obs_frames, "cache": str(cache),
                    "members": [str(m.run_dir) for m in members], "temperature": None, "ece_calibrated": None})
-    samples.close()
+    for each in by_appearance.values():
+        each.close()
     if json_out is not None:
         write_json_atomic(Path(json_out), result)
     return result
