@@ -126,7 +126,7 @@ def runs(tiny_cache, tmp_path_factory):
 def test_runs_record_the_groups_and_read_their_width(runs, tiny_cache):
     with open_cache(tiny_cache) as cache:
         dim = cache.pedestrian_dim
-    for name, run_dir in runs.items():
+    for run_dir in runs.values():
         config = json.loads((run_dir / "config.json").read_text())
         assert config["train"]["appearance"] == "orientation"
         assert config["cache"]["pedestrian_dim"] == dim  # the cache's identity, unchanged
