@@ -7,6 +7,9 @@ forecast), a label with its track id and that probability in per cent, and besid
 the K-frame forecast with the ground truth where the annotations have it. Every frame carries its
 number and time, the scene context where known (traffic light, ego vehicle), a legend, other
 annotated objects, and a banner when there is no video. The mp4 has the source's frame count and size.
+A box whose orientation the annotations give (JAAD's appearance file) carries a white mark of it below
+its top edge, the orientation the predictor was given: an arrow pointing left or right, a filled dot for
+front (facing the camera), a ring for back.
 
 The forecasts come from `OnlinePredictor` fed the boxes frame by frame (geometry mode needs only them;
 visual mode also the decoded frames), so every box shows what the model would have said online at
@@ -27,6 +30,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from stipgraph.cache.schema import APPEARANCE_FIELDS, ORIENTATION_FIELDS
 from stipgraph.datasets import jaad
 from stipgraph.datasets.mot import read_mot_tracks
 from stipgraph.datasets.records import Video
@@ -35,6 +39,7 @@ from stipgraph.errors import InputError
 from stipgraph.extract.video import iter_frames, probe_video
 from stipgraph.io import write_bytes_atomic
 from stipgraph.online import FrameObject, OnlinePredictor, Pedestrian, Prediction
+from stipgraph.online.inputs import ORIENTATIONS
 
 BLANK_GREY = 48
 """Grey level of the blank canvas drawn when a dataset has no video."""
@@ -136,20 +141,37 @@ def draw_chart(image: np.ndarray, at: tuple[int, int], probabilities: np.ndarray
     return left, top, right, bottom
 
 
+def draw_orientation(image: np.ndarray, box: tuple[int, int, int, int], orientation: str) -> None:
+    """Mark a box's orientation (one of ORIENTATIONS) in white just below its top edge, in place."""
+    x1, y1, x2, y2 = box
+    size = int(np.clip(min(x2 - x1, y2 - y1) // 3, 2, 12))
+    centre = ((x1 + x2) // 2, y1 + size + 2)
+    if orientation in ("left", "right"):
+        sign = -1 if orientation == "left" else 1
+        cv2.arrowedLine(image, (centre[0] - sign * size, centre[1]), (centre[0] + sign * size, centre[1]), WHITE, 1,
+                        tipLength=0.5)
+    else:
+        cv2.circle(image, centre, max(size // 2, 1), WHITE, -1 if orientation == "front" else 1)
+
+
 def draw_forecast(image: np.ndarray, box: np.ndarray, forecast: Prediction | None, track_id: str | None = None,
                   truth: np.ndarray | None = None, style: Style | None = None,
-                  parts: Sequence[str] = ("chart", "box"), taken: list[Box] | None = None) -> dict[str, Box]:
+                  parts: Sequence[str] = ("chart", "box"), taken: list[Box] | None = None,
+                  orientation: str | None = None) -> dict[str, Box]:
     """Draw one pedestrian into `image` (H, W, 3) RGB uint8, in place: its box coloured by the crossing
     probability at the end of the horizon (grey before the first forecast, thin while fewer than T frames
     were seen) with a label of its id and that probability (part `box`), and a chart of the K-frame
     forecast beside the box with the ground truth where `truth` has it (part `chart`; `render` draws every
     chart first, so boxes and ids stay on top). Labels and charts avoid the regions in `taken` where they
-    can, and are added to it. Returns the drawn regions by name."""
+    can, and are added to it. With an `orientation` (front, back, left, right) the box carries its mark.
+    Returns the drawn regions by name."""
     height, width = image.shape[:2]
     style = style or Style.for_frame(width, height)
     x1, y1, x2, y2 = (round(v) for v in np.clip(np.asarray(box, np.float64), 0, [width - 1, height - 1] * 2))
     name = "?" if track_id is None else str(track_id)
     regions: dict[str, Box] = {}
+    if orientation is not None and "box" in parts:
+        draw_orientation(image, (x1, y1, x2, y2), orientation)
     if forecast is None:
         if "box" in parts:
             cv2.rectangle(image, (x1, y1), (x2, y2), GREY, 1)
@@ -305,14 +327,38 @@ def tracks_source(tracks: Path, clip: Path, classes: str | None = None) -> Sourc
     return Source(video, Path(clip), None, tuple(missing))
 
 
+def box_appearance(track, row: int) -> tuple[tuple[int, ...] | None, dict[str, int] | None]:
+    """(orientation flags, appearance flags by name) of one annotated box, each None where unknown (the box has
+    no appearance record), as `Pedestrian` takes them."""
+    flags = track.appearance or {}
+    found = []
+    for names in (ORIENTATION_FIELDS, APPEARANCE_FIELDS):
+        values = [int(flags[name][row]) for name in names if name in flags]
+        found.append(values if len(values) == len(names) and min(values) >= 0 else None)
+    orientation, appearance = found
+    return (None if orientation is None else tuple(orientation),
+            None if appearance is None else dict(zip(APPEARANCE_FIELDS, appearance)))
+
+
+def orientation_word(orientation: tuple[int, ...] | None) -> str | None:
+    """The one orientation (ORIENTATIONS) four flags set, or None (unknown, none set, or more than one)."""
+    if orientation is None or sum(orientation) != 1:
+        return None
+    return ORIENTATIONS[list(orientation).index(1)]
+
+
 def frame_objects(video: Video) -> dict[int, tuple[list[Pedestrian], list[FrameObject], list[bool]]]:
-    """Frame -> its person boxes (and whether each is on this video's own camera) and other objects."""
+    """Frame -> its person boxes (with their annotated orientation and appearance flags, where known, and
+    whether each is on this video's own camera) and other objects."""
     by_frame: dict[int, tuple[list[Pedestrian], list[FrameObject], list[bool]]] = {}
     for track in video.tracks:
         offset = float((track.attributes or {}).get("x_offset", 0) or 0)
-        for frame, box, occlusion in zip(np.asarray(track.frames).tolist(), track.boxes, track.occlusion):
+        for row, (frame, box, occlusion) in enumerate(zip(np.asarray(track.frames).tolist(), track.boxes,
+                                                          track.occlusion)):
             pedestrians, _, own = by_frame.setdefault(int(frame), ([], [], []))
-            pedestrians.append(Pedestrian(track.track_id, box.tolist(), int(occlusion), offset))
+            orientation, appearance = box_appearance(track, row)
+            pedestrians.append(Pedestrian(track.track_id, box.tolist(), int(occlusion), offset, orientation,
+                                          appearance))
             own.append(offset == 0)
     for obj in video.objects:
         offset = float((obj.attributes or {}).get("x_offset", 0) or 0)
@@ -414,7 +460,8 @@ def render(source: Source, checkpoint: Path, out: Path, progress: bool = True,
                     for pedestrian in shown:
                         labels = future_truth(truth.get(pedestrian.track_id), index, predictor.horizon)
                         draw_forecast(image, np.asarray(pedestrian.box), forecasts.get(pedestrian.track_id),
-                                      pedestrian.track_id, labels, style, parts=(part,), taken=taken)
+                                      pedestrian.track_id, labels, style, parts=(part,), taken=taken,
+                                      orientation=orientation_word(pedestrian.orientation))
                 drawn += len(shown)
                 draw_frame_panels(image, index, count, fps, context_words(context, spec), source.clip is None, style)
                 draw_legend(image, predictor.horizon, predictor.obs_frames, bool(truth), style)
