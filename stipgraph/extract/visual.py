@@ -267,21 +267,42 @@ def extract_video_visual(
     """
     if max_objects < 0 or batch_size < 1:
         raise ValueError(f"max_objects must be >= 0 and batch_size >= 1, got {max_objects}, {batch_size}")
-    width, height = video.width, video.height
-    appearance = _BatchQueue(appearance_encoder, batch_size)
-    masks = _BatchQueue(mask_encoder, batch_size)  # object union masks and frame context share the mask encoder
-    appearance_size, mask_size = appearance_encoder.input_size, mask_encoder.input_size
-
-    context = np.zeros((video.n_frames, mask_encoder.feature_dim), dtype=np.float32)  # (n_frames, Dc)
-    pedestrian = [np.zeros((t.n_frames, appearance_encoder.feature_dim), np.float32) for t in video.tracks]  # (L, 512) each
-    object_features: list[list[np.ndarray | None]] = [[] for _ in video.tracks]  # M rows each, filled by the queue
-    object_spatial: list[list[np.ndarray]] = [[] for _ in video.tracks]
-    object_class: list[list[int]] = [[] for _ in video.tracks]
-    object_counts = [np.zeros(t.n_frames, np.int64) for t in video.tracks]  # (L,) objects per box
-
+    crops = _Crops(_BatchQueue(appearance_encoder, batch_size), _BatchQueue(mask_encoder, batch_size),
+                   max_objects, pedestrian_margin, self_iou)
+    rows = _VisualRows.empty(video, appearance_encoder.feature_dim, mask_encoder.feature_dim)
     by_frame = boxes_by_frame(video)
-    wanted = sorted(by_frame)
+    canvas = _joint_canvas(video, video_path, segmenter, side_views)
+    clock = _queue_frames(video, by_frame, canvas, rows, crops)
+    crops.appearance.flush()
+    crops.masks.flush()
 
+    tracks = {
+        track.track_id: _track_arrays(video, index, rows, box_descriptors, mask_encoder.feature_dim)
+        for index, track in enumerate(video.tracks)
+    }
+    if timings is not None:
+        appearance, masks = crops.appearance, crops.masks
+        timings.update(
+            decode_s=clock["decode"], segment_s=clock["segment"], crop_s=clock["crop"],
+            encode_appearance_s=appearance.seconds, encode_mask_s=masks.seconds,
+            frames=float(len(by_frame)), appearance_images=float(appearance.encoded), mask_images=float(masks.encoded),
+        )
+    return {"context": rows.context, "tracks": tracks}
+
+
+@dataclass(frozen=True)
+class _Canvas:
+    """The camera views of one extraction and where their boxes land on the front view's canvas."""
+
+    views: list[tuple[str, Path, Segmenter | None]]  # (view, video file, segmenter or None), front first
+    names: list[str]  # the views' names, in `views` order
+    track_views: list[str]  # per track: the view its boxes are annotated on
+    shifts: np.ndarray  # (n_tracks, 4) x offset of each track's boxes onto the canvas
+    box: np.ndarray  # (4,) the joint canvas, x1 y1 x2 y2
+
+
+def _joint_canvas(video: Video, video_path: Path, segmenter: Segmenter, side_views: Sequence[SideView]) -> _Canvas:
+    """The front view plus `side_views`, checked distinct and known, each track's view and the joint canvas."""
     views = [("front", video_path, segmenter)] + [(side.view, side.video_path, side.segmenter) for side in side_views]
     names = [view for view, _, _ in views]
     if len(set(names)) != len(names) or not set(names) <= set(VIEW_OFFSETS):
@@ -289,9 +310,85 @@ def extract_video_visual(
     track_views = [_track_view(video, track, names) for track in video.tracks]
     shifts = np.array([[track_x_offset(t), 0, track_x_offset(t), 0] for t in video.tracks], np.float32).reshape(-1, 4)
     offsets = [VIEW_OFFSETS[view] for view in names]
-    canvas = np.array([min(offsets) * width, 0, (max(offsets) + 1) * width, height], dtype=np.float32)
-    streams = [iter_frames(path, wanted, expected_size=(width, height)) for _, path, _ in views]
+    box = np.array([min(offsets) * video.width, 0, (max(offsets) + 1) * video.width, video.height], dtype=np.float32)
+    return _Canvas(views, names, track_views, shifts, box)
 
+
+@dataclass
+class _VisualRows:
+    """The output arrays of one video, which the encoder queues fill as their batches are encoded."""
+
+    context: np.ndarray  # (n_frames, Dc)
+    pedestrian: list[np.ndarray]  # (L, 512) each
+    object_features: list[list[np.ndarray | None]]  # M rows each, filled by the queue
+    object_spatial: list[list[np.ndarray]]  # (n, 8) blocks each
+    object_class: list[list[int]]
+    object_counts: list[np.ndarray]  # (L,) objects per box
+
+    @classmethod
+    def empty(cls, video: Video, appearance_dim: int, context_dim: int) -> _VisualRows:
+        """Zero context and pedestrian rows for every frame and box of `video`, no object rows yet."""
+        return cls(
+            context=np.zeros((video.n_frames, context_dim), dtype=np.float32),
+            pedestrian=[np.zeros((t.n_frames, appearance_dim), np.float32) for t in video.tracks],
+            object_features=[[] for _ in video.tracks],
+            object_spatial=[[] for _ in video.tracks],
+            object_class=[[] for _ in video.tracks],
+            object_counts=[np.zeros(t.n_frames, np.int64) for t in video.tracks],
+        )
+
+
+@dataclass(frozen=True)
+class _Crops:
+    """How one extraction crops and queues its images: the two encoder queues and the crop options."""
+
+    appearance: _BatchQueue
+    masks: _BatchQueue  # object union masks and frame context share the mask encoder
+    max_objects: int
+    pedestrian_margin: float
+    self_iou: float
+
+
+def _frame_objects(video: Video, canvas: _Canvas, frame_index: int, rgb_of: Mapping[str, np.ndarray]) -> list[SceneObject]:
+    """The objects every view's segmenter finds in one frame, moved onto the joint canvas."""
+    objects: list[SceneObject] = []
+    for view, _, view_segmenter in canvas.views:
+        if view_segmenter is not None:
+            objects += shift_side_view_objects(view_segmenter.segment(video, frame_index, rgb_of[view]), view, video.width)
+    return objects
+
+
+def _queue_box(
+    video: Video, index: int, row: int, rgb: np.ndarray, objects: Sequence[SceneObject],
+    canvas: _Canvas, rows: _VisualRows, crops: _Crops,
+) -> None:
+    """Queue one person box: its pedestrian crop, then the union mask of each object chosen for it."""
+    track = video.tracks[index]
+    view_box = np.asarray(track.boxes[row], dtype=np.float32)  # in its own camera's image
+    crop = pedestrian_crop(rgb, view_box, crops.appearance.encoder.input_size, crops.pedestrian_margin)
+    crops.appearance.add(crop, rows.pedestrian[index], row)
+    ped_box = view_box + canvas.shifts[index]  # on the joint canvas
+    chosen = select_objects(ped_box, track.track_id, objects, crops.max_objects, crops.self_iou)
+    rows.object_counts[index][row] = len(chosen)
+    if chosen:
+        obj_boxes = np.array([objects[i].box for i in chosen], dtype=np.float32)  # (n, 4)
+        rows.object_spatial[index].append(spatial_vector(ped_box, obj_boxes, video.width, video.height))  # (n, 8)
+    mask_size = crops.masks.encoder.input_size
+    for i in chosen:
+        obj = objects[i]
+        features = rows.object_features[index]
+        features.append(None)
+        crops.masks.add(union_mask_image(ped_box, obj.box, obj.mask, obj.origin, mask_size), features, len(features) - 1)
+        rows.object_class[index].append(obj.class_id)
+
+
+def _queue_frames(
+    video: Video, by_frame: Mapping[int, list[tuple[int, int]]], canvas: _Canvas, rows: _VisualRows, crops: _Crops
+) -> dict[str, float]:
+    """Decode the wanted frames of every view in one pass and queue each frame's context mask and
+    boxes; seconds spent decoding, segmenting and cropping (batches encoded on the way excluded)."""
+    streams = [iter_frames(path, sorted(by_frame), expected_size=(video.width, video.height)) for _, path, _ in canvas.views]
+    mask_size = crops.masks.encoder.input_size
     clock = {"decode": 0.0, "segment": 0.0, "crop": 0.0}
     start = time.perf_counter()
     for count, decoded in enumerate(zip(*streams), 1):
@@ -299,65 +396,42 @@ def extract_video_visual(
         if TRIM_EVERY_FRAMES and count % TRIM_EVERY_FRAMES == 0:
             RELEASE_FREE_MEMORY()
         frame_index = decoded[0][0]
-        rgb_of = {view: rgb for view, (_, rgb) in zip(names, decoded)}
+        rgb_of = {view: rgb for view, (_, rgb) in zip(canvas.names, decoded)}
         start = time.perf_counter()
-        objects: list[SceneObject] = []
-        for view, _, view_segmenter in views:
-            if view_segmenter is not None:
-                objects += shift_side_view_objects(view_segmenter.segment(video, frame_index, rgb_of[view]), view, width)
+        objects = _frame_objects(video, canvas, frame_index, rgb_of)
         clock["segment"] += time.perf_counter() - start
 
         start = time.perf_counter()
-        masks.add(context_mask_image([(o.mask, o.origin) for o in objects], canvas, mask_size), context, frame_index)
+        context = context_mask_image([(o.mask, o.origin) for o in objects], canvas.box, mask_size)
+        crops.masks.add(context, rows.context, frame_index)
         for index, row in by_frame[frame_index]:
-            track = video.tracks[index]
-            view_box = np.asarray(track.boxes[row], dtype=np.float32)  # in its own camera's image
-            crop = pedestrian_crop(rgb_of[track_views[index]], view_box, appearance_size, pedestrian_margin)
-            appearance.add(crop, pedestrian[index], row)
-            ped_box = view_box + shifts[index]  # on the joint canvas
-            chosen = select_objects(ped_box, track.track_id, objects, max_objects, self_iou)
-            object_counts[index][row] = len(chosen)
-            if chosen:
-                obj_boxes = np.array([objects[i].box for i in chosen], dtype=np.float32)  # (n, 4)
-                object_spatial[index].append(spatial_vector(ped_box, obj_boxes, width, height))  # (n, 8)
-            for i in chosen:
-                obj = objects[i]
-                rows = object_features[index]
-                rows.append(None)
-                masks.add(union_mask_image(ped_box, obj.box, obj.mask, obj.origin, mask_size), rows, len(rows) - 1)
-                object_class[index].append(obj.class_id)
+            _queue_box(video, index, row, rgb_of[canvas.track_views[index]], objects, canvas, rows, crops)
         clock["crop"] += time.perf_counter() - start
         start = time.perf_counter()
-    clock["crop"] -= appearance.seconds + masks.seconds  # full batches were encoded inside the loop
-    appearance.flush()
-    masks.flush()
+    clock["crop"] -= crops.appearance.seconds + crops.masks.seconds  # full batches were encoded inside the loop
+    return clock
 
-    tracks = {}
-    for index, track in enumerate(video.tracks):
-        ped_features = pedestrian[index]
-        if box_descriptors:
-            from stipgraph.extract.geometry import pedestrian_features
 
-            geometry = pedestrian_features(track.frames, track.boxes, track.occlusion, width, height, video.fps)
-            ped_features = np.concatenate([ped_features, geometry], axis=1)  # (L, 512 + Dg)
-        rows, spatial = object_features[index], object_spatial[index]
-        tracks[track.track_id] = {
-            "frames": np.asarray(track.frames, dtype=np.int32),
-            "boxes": np.asarray(track.boxes, dtype=np.float32).reshape(-1, 4),
-            "pedestrian": ped_features.astype(np.float32),
-            "object_offsets": np.concatenate([[0], np.cumsum(object_counts[index])]).astype(np.int64),  # (L+1,)
-            "object_features": np.stack(rows) if rows else np.zeros((0, mask_encoder.feature_dim), np.float32),
-            "object_spatial": np.concatenate(spatial) if spatial else np.zeros((0, 8), np.float32),
-            "object_class": np.asarray(object_class[index], dtype=np.int16),
-            "labels": {name: np.asarray(values, dtype=np.int8) for name, values in track.behaviour.items()},
-        }
-    if timings is not None:
-        timings.update(
-            decode_s=clock["decode"], segment_s=clock["segment"], crop_s=clock["crop"],
-            encode_appearance_s=appearance.seconds, encode_mask_s=masks.seconds,
-            frames=float(len(wanted)), appearance_images=float(appearance.encoded), mask_images=float(masks.encoded),
-        )
-    return {"context": context, "tracks": tracks}
+def _track_arrays(video: Video, index: int, rows: _VisualRows, box_descriptors: bool, object_dim: int) -> dict[str, Any]:
+    """The cache arrays of one track from its filled rows (plus geometry's box descriptors if asked)."""
+    track = video.tracks[index]
+    ped_features = rows.pedestrian[index]
+    if box_descriptors:
+        from stipgraph.extract.geometry import pedestrian_features
+
+        geometry = pedestrian_features(track.frames, track.boxes, track.occlusion, video.width, video.height, video.fps)
+        ped_features = np.concatenate([ped_features, geometry], axis=1)  # (L, 512 + Dg)
+    features, spatial = rows.object_features[index], rows.object_spatial[index]
+    return {
+        "frames": np.asarray(track.frames, dtype=np.int32),
+        "boxes": np.asarray(track.boxes, dtype=np.float32).reshape(-1, 4),
+        "pedestrian": ped_features.astype(np.float32),
+        "object_offsets": np.concatenate([[0], np.cumsum(rows.object_counts[index])]).astype(np.int64),  # (L+1,)
+        "object_features": np.stack(features) if features else np.zeros((0, object_dim), np.float32),
+        "object_spatial": np.concatenate(spatial) if spatial else np.zeros((0, 8), np.float32),
+        "object_class": np.asarray(rows.object_class[index], dtype=np.int16),
+        "labels": {name: np.asarray(values, dtype=np.int8) for name, values in track.behaviour.items()},
+    }
 
 
 def visual_feature_mode(
