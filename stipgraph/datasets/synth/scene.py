@@ -22,6 +22,7 @@ The planted crossing rule (what a model can learn):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -239,40 +240,31 @@ def _candidate_plan(agent: Agent, rng: np.random.Generator, scene_zc: float, fps
     }
 
 
-def simulate_scene(
-    rng: np.random.Generator, n_frames: int, fps: float, width: int, height: int
-) -> Scene:
-    """Simulate one video of `n_frames` frames at `fps`; all randomness comes from `rng`."""
-    if n_frames < 2:
-        raise ValueError("a synthetic video needs at least 2 frames")
-    dt = 1.0 / fps
-    zc = float(rng.uniform(22.0, 42.0))
-    plan = str(rng.choice(LIGHT_PLANS, p=LIGHT_PLAN_PROBABILITIES))
-    light = _light_states(rng, plan, n_frames)
-    weather = str(rng.choice(["clear", "cloudy"]))
-    sky = (235, 200, 150) if weather == "clear" else (190, 185, 180)
-
+def _fixed_agents(rng: np.random.Generator, n_frames: int, zc: float) -> list[Agent]:
+    """The scene's fixed agents: the crosswalk, the traffic light, maybe a pedestrian sign and a transit station."""
     agents: list[Agent] = []
-
-    def next_id() -> int:
-        return len(agents)
-
-    crosswalk = Agent(next_id(), "crosswalk", "", (2 * ROAD_HALF_WIDTH, 0.0, CROSSWALK_DEPTH),
+    crosswalk = Agent(len(agents), "crosswalk", "", (2 * ROAD_HALF_WIDTH, 0.0, CROSSWALK_DEPTH),
                       np.tile([0.0, 0.0, zc + CROSSWALK_DEPTH / 2], (n_frames, 1)), CLASS_CROSSWALK_ZEBRA)
     agents.append(crosswalk)
-    light_agent = Agent(next_id(), "traffic_light", "", (0.4, 1.0, 0.3),
+    light_agent = Agent(len(agents), "traffic_light", "", (0.4, 1.0, 0.3),
                         np.tile([2.2, 4.3, zc + CROSSWALK_DEPTH + 0.5], (n_frames, 1)), CLASS_TRAFFIC_LIGHT,
                         subtype="regular")
     agents.append(light_agent)
     if rng.random() < 0.6:
-        agents.append(Agent(next_id(), "sign", "", (0.6, 0.6, 0.05),
+        agents.append(Agent(len(agents), "sign", "", (0.6, 0.6, 0.05),
                             np.tile([ROAD_HALF_WIDTH + 0.8, 2.0, zc - 2.5], (n_frames, 1)), CLASS_SIGN_FRONT,
                             subtype="ped_blue"))
     if rng.random() < 0.4:
-        agents.append(Agent(next_id(), "transit_station", "", (1.2, 2.5, 3.5),
+        agents.append(Agent(len(agents), "transit_station", "", (1.2, 2.5, 3.5),
                             np.tile([ROAD_HALF_WIDTH + 2.3, 0.0, zc + rng.uniform(10.0, 20.0)], (n_frames, 1)),
                             0, colors=((200, 190, 150),)))
+    return agents
 
+
+def _traffic(
+    rng: np.random.Generator, n_frames: int, zc: float, agents: list[Agent]
+) -> tuple[_Driver, list[tuple[Agent, _Driver]]]:
+    """The ego's driver (waiting at its stop line or cruising) and 0-3 oncoming vehicles, appended to `agents`."""
     cruise = float(rng.uniform(7.0, 12.0))
     if rng.random() < EGO_WAITING_PROBABILITY:
         ego = _Driver(1, zc - EGO_STOP_GAP - float(rng.uniform(0.3, 3.0)), 0.0, cruise, 4.5, zc - EGO_STOP_GAP)
@@ -285,21 +277,27 @@ def simulate_scene(
         subtype = str(rng.choice(names, p=[VEHICLE_TYPES[n][4] for n in names]))
         w, h, length, class_id, _ = VEHICLE_TYPES[subtype]
         speed = float(rng.uniform(8.0, 13.0))
-        agent = Agent(next_id(), "vehicle", "oncoming", (w, h, length), np.zeros((n_frames, 3)), class_id,
+        agent = Agent(len(agents), "vehicle", "oncoming", (w, h, length), np.zeros((n_frames, 3)), class_id,
                       subtype=subtype, colors=(_color(rng), (60, 50, 40)))
         agent.speed = np.zeros(n_frames)
         agents.append(agent)
         drivers.append((agent, _Driver(-1, -front_z, speed, speed, length,
                                         -(zc + CROSSWALK_DEPTH + ONCOMING_STOP_GAP))))
         front_z += length + float(rng.uniform(10.0, 30.0))
+    return ego, drivers
 
-    candidates = [_pedestrian(rng, next_id() + i, "candidate", n_frames, fps) for i in range(int(rng.integers(2, 5)))]
+
+def _people(
+    rng: np.random.Generator, n_frames: int, fps: float, zc: float, agents: list[Agent]
+) -> tuple[list[Agent], dict[int, dict], list[tuple[Agent, dict]]]:
+    """Candidates and their plans, walkers and bystanders with their motion, and maybe a group, appended to `agents`."""
+    candidates = [_pedestrian(rng, len(agents) + i, "candidate", n_frames, fps) for i in range(int(rng.integers(2, 5)))]
     agents.extend(candidates)
     plans = {a.agent_id: _candidate_plan(a, rng, zc, fps) for a in candidates}
     others: list[tuple[Agent, dict]] = []
     for role, count in (("walker", int(rng.integers(0, 2))), ("bystander", int(rng.integers(1, 3)))):
         for _ in range(count):
-            agent = _pedestrian(rng, next_id(), role, n_frames, fps)
+            agent = _pedestrian(rng, len(agents), role, n_frames, fps)
             agents.append(agent)
             along = int(rng.choice([-1, 1]))
             z0 = zc + CROSSWALK_DEPTH / 2 + along * float(rng.uniform(9.0, 35.0))
@@ -315,12 +313,16 @@ def simulate_scene(
                         for i in range(size))
         side = int(rng.choice([-1, 1]))
         along = int(rng.choice([-1, 1]))
-        group = Agent(next_id(), "group", "group", (0.6 * size, max(m[2] for m in members), 0.9),
+        group = Agent(len(agents), "group", "group", (0.6 * size, max(m[2] for m in members), 0.9),
                       np.tile([side * (ROAD_HALF_WIDTH + 1.6), 0.0,
                                zc + CROSSWALK_DEPTH / 2 + along * float(rng.uniform(8.0, 25.0))], (n_frames, 1)),
                       CLASS_PERSON, colors=tuple(_color(rng) for _ in members), members=members, side=side)
         agents.append(group)
+    return candidates, plans, others
 
+
+def _zero_behaviour(agents: Sequence[Agent], n_frames: int) -> None:
+    """Give every pedestrian and group all-zero per-frame behaviour and motion arrays (a drawn look schedule stays)."""
     for agent in agents:
         if agent.kind in ("pedestrian", "group"):
             for name in ("cross", "walking", "gesture", "nodding"):
@@ -331,6 +333,102 @@ def simulate_scene(
             agent.gait = np.zeros(n_frames)
             agent.speed = np.zeros(n_frames)
 
+
+def _place_vehicles(ego: _Driver, drivers: Sequence[tuple[Agent, _Driver]], t: int, zc: float) -> bool:
+    """Record the oncoming vehicles' frame-`t` positions and speeds; whether any vehicle moves near the crosswalk."""
+    moving_near = ego.speed > MOVING_SPEED and _near_crosswalk((ego.front - 3.5, ego.front + 1.0), zc)
+    for agent, driver in drivers:
+        z_min, z_max = driver.extent_z()
+        agent.position[t] = (ONCOMING_LANE_X, 0.0, (z_min + z_max) / 2)
+        agent.speed[t] = driver.speed
+        moving_near |= driver.speed > MOVING_SPEED and _near_crosswalk((z_min, z_max), zc)
+    return moving_near
+
+
+def _step_candidate(agent: Agent, state: dict, t: int, allowed: bool, dt: float, fps: float) -> None:
+    """Frame `t` of one candidate: decide when the rule allows, arrive, wait or cross; its behaviour flags."""
+    if t >= agent.arrival_frame and agent.decision_frame < 0 and allowed:
+        agent.decision_frame = t
+        agent.onset_frame = t + state["delay"]
+    moving_z = moving_x = 0.0
+    if t < agent.arrival_frame:
+        moving_z = state["approach"] * state["walk"]
+        state["z"] = state["wait_z"] - state["approach"] * state["walk"] * (agent.arrival_frame - t) * dt
+    elif 0 <= agent.onset_frame <= t and not state["done"]:
+        moving_x = -agent.side * state["walk"]
+        if agent.side * state["x"] < -(ROAD_HALF_WIDTH + 0.3):
+            state["done"] = True
+    if state["done"]:
+        moving_z, moving_x = state["approach"] * state["walk"], 0.0
+    agent.position[t] = (state["x"], 0.0, state["z"])
+    agent.cross[t] = int(0 <= agent.onset_frame <= t and not state["done"])
+    agent.walking[t] = int(moving_x != 0.0 or moving_z != 0.0)
+    agent.heading_x[t] = moving_x != 0.0
+    agent.speed[t] = abs(moving_x) + abs(moving_z)
+    state["phase"] += agent.speed[t] * dt / 0.35
+    agent.gait[t] = state["phase"]
+    if agent.decision_frame >= 0:
+        if agent.decision_frame - 0.5 * fps <= t <= agent.onset_frame:
+            agent.looking[t] = 1
+        if state["gestures"] and abs(t - agent.onset_frame) <= 0.3 * fps:
+            agent.gesture[t] = 1
+        if state["nods"] and agent.onset_frame - 0.2 * fps <= t <= agent.onset_frame:
+            agent.nodding[t] = 1
+    state["x"] += moving_x * dt
+    state["z"] += moving_z * dt
+
+
+def _step_other(agent: Agent, state: dict, t: int, dt: float) -> None:
+    """Frame `t` of one walker or bystander: its position, then a step along the sidewalk."""
+    agent.position[t] = (state["x"], 0.0, state["z"])
+    agent.walking[t] = int(state["v"] != 0.0)
+    agent.speed[t] = abs(state["v"])
+    state["phase"] += abs(state["v"]) * dt / 0.35
+    agent.gait[t] = state["phase"]
+    state["z"] += state["v"] * dt
+
+
+def _drive(ego: _Driver, drivers: Sequence[tuple[Agent, _Driver]], light: str, occupied: bool, dt: float) -> None:
+    """Advance the ego and the oncoming vehicles one frame; each oncoming one keeps its gap to the one ahead."""
+    _step(ego, _target_speed(ego, light, occupied, None), dt)
+    ordered = sorted(drivers, key=lambda item: -item[1].front)
+    for index, (_, driver) in enumerate(ordered):
+        leader = None
+        if index > 0:
+            ahead = ordered[index - 1][1]
+            leader = ahead.front - ahead.length
+        _step(driver, _target_speed(driver, light, occupied, leader), dt)
+
+
+def _draw_intentions(
+    rng: np.random.Generator, candidates: Sequence[Agent], others: Sequence[tuple[Agent, dict]], n_frames: int
+) -> None:
+    """The probability a human would give each pedestrian's crossing: high for those who cross, low for the rest."""
+    for agent in candidates:
+        crosses = 0 <= agent.onset_frame < n_frames
+        agent.intention = float(rng.uniform(0.75, 1.0) if crosses else rng.uniform(0.55, 0.9))
+    for agent, _ in others:
+        agent.intention = float(rng.uniform(0.0, 0.3) if agent.role == "walker" else rng.uniform(0.0, 0.2))
+
+
+def simulate_scene(
+    rng: np.random.Generator, n_frames: int, fps: float, width: int, height: int
+) -> Scene:
+    """Simulate one video of `n_frames` frames at `fps`; all randomness comes from `rng`."""
+    if n_frames < 2:
+        raise ValueError("a synthetic video needs at least 2 frames")
+    dt = 1.0 / fps
+    zc = float(rng.uniform(22.0, 42.0))
+    plan = str(rng.choice(LIGHT_PLANS, p=LIGHT_PLAN_PROBABILITIES))
+    light = _light_states(rng, plan, n_frames)
+    weather = str(rng.choice(["clear", "cloudy"]))
+    sky = (235, 200, 150) if weather == "clear" else (190, 185, 180)
+
+    agents = _fixed_agents(rng, n_frames, zc)
+    ego, drivers = _traffic(rng, n_frames, zc, agents)
+    candidates, plans, others = _people(rng, n_frames, fps, zc, agents)
+    _zero_behaviour(agents, n_frames)
+
     ego_x = EGO_LANE_X + 0.05 * np.sin(np.arange(n_frames) * dt * 1.3 + rng.uniform(0, 6))
     ego_yaw = 0.006 * np.sin(np.arange(n_frames) * dt * 0.9 + rng.uniform(0, 6))
     ego_z = np.zeros(n_frames)
@@ -340,71 +438,17 @@ def simulate_scene(
     for t in range(n_frames):
         ego_z[t] = ego.front
         ego_speed[t] = ego.speed
-        moving_near = ego.speed > MOVING_SPEED and _near_crosswalk((ego.front - 3.5, ego.front + 1.0), zc)
-        for agent, driver in drivers:
-            z_min, z_max = driver.extent_z()
-            agent.position[t] = (ONCOMING_LANE_X, 0.0, (z_min + z_max) / 2)
-            agent.speed[t] = driver.speed
-            moving_near |= driver.speed > MOVING_SPEED and _near_crosswalk((z_min, z_max), zc)
+        moving_near = _place_vehicles(ego, drivers, t, zc)
         near[t] = moving_near
         allowed = light[t] == "red" and not moving_near
-
         for agent in candidates:
-            state = plans[agent.agent_id]
-            if t >= agent.arrival_frame and agent.decision_frame < 0 and allowed:
-                agent.decision_frame = t
-                agent.onset_frame = t + state["delay"]
-            moving_z = moving_x = 0.0
-            if t < agent.arrival_frame:
-                moving_z = state["approach"] * state["walk"]
-                state["z"] = state["wait_z"] - state["approach"] * state["walk"] * (agent.arrival_frame - t) * dt
-            elif 0 <= agent.onset_frame <= t and not state["done"]:
-                moving_x = -agent.side * state["walk"]
-                if agent.side * state["x"] < -(ROAD_HALF_WIDTH + 0.3):
-                    state["done"] = True
-            if state["done"]:
-                moving_z, moving_x = state["approach"] * state["walk"], 0.0
-            agent.position[t] = (state["x"], 0.0, state["z"])
-            agent.cross[t] = int(0 <= agent.onset_frame <= t and not state["done"])
-            agent.walking[t] = int(moving_x != 0.0 or moving_z != 0.0)
-            agent.heading_x[t] = moving_x != 0.0
-            agent.speed[t] = abs(moving_x) + abs(moving_z)
-            state["phase"] += agent.speed[t] * dt / 0.35
-            agent.gait[t] = state["phase"]
-            if agent.decision_frame >= 0:
-                if agent.decision_frame - 0.5 * fps <= t <= agent.onset_frame:
-                    agent.looking[t] = 1
-                if state["gestures"] and abs(t - agent.onset_frame) <= 0.3 * fps:
-                    agent.gesture[t] = 1
-                if state["nods"] and agent.onset_frame - 0.2 * fps <= t <= agent.onset_frame:
-                    agent.nodding[t] = 1
-            state["x"] += moving_x * dt
-            state["z"] += moving_z * dt
-
+            _step_candidate(agent, plans[agent.agent_id], t, allowed, dt, fps)
         for agent, state in others:
-            agent.position[t] = (state["x"], 0.0, state["z"])
-            agent.walking[t] = int(state["v"] != 0.0)
-            agent.speed[t] = abs(state["v"])
-            state["phase"] += abs(state["v"]) * dt / 0.35
-            agent.gait[t] = state["phase"]
-            state["z"] += state["v"] * dt
-
+            _step_other(agent, state, t, dt)
         occupied = any(a.cross[t] for a in candidates)
-        _step(ego, _target_speed(ego, str(light[t]), occupied, None), dt)
-        ordered = sorted(drivers, key=lambda item: -item[1].front)
-        for index, (_, driver) in enumerate(ordered):
-            leader = None
-            if index > 0:
-                ahead = ordered[index - 1][1]
-                leader = ahead.front - ahead.length
-            _step(driver, _target_speed(driver, str(light[t]), occupied, leader), dt)
+        _drive(ego, drivers, str(light[t]), occupied, dt)
 
-    for agent in candidates:
-        crosses = 0 <= agent.onset_frame < n_frames
-        agent.intention = float(rng.uniform(0.75, 1.0) if crosses else rng.uniform(0.55, 0.9))
-    for agent, _ in others:
-        agent.intention = float(rng.uniform(0.0, 0.3) if agent.role == "walker" else rng.uniform(0.0, 0.2))
-
+    _draw_intentions(rng, candidates, others, n_frames)
     ego_acceleration = np.gradient(ego_speed, dt)
     buildings, colors = _buildings(rng, zc)
     return Scene(
