@@ -48,7 +48,7 @@ from tqdm import tqdm
 from stipgraph.datasets.records import Video
 from stipgraph.datasets.registry import get_reader
 from stipgraph.errors import InputError
-from stipgraph.extract.encoders import FEATURE_DIM, imagenet_preprocessing, load_encoder
+from stipgraph.extract.encoders import FEATURE_DIM, Encoder, imagenet_preprocessing, load_encoder
 from stipgraph.extract.masks import (
     DEFAULT_PEDESTRIAN_MARGIN,
     context_mask_image,
@@ -381,6 +381,28 @@ def _fmt(value: Any) -> Any:
     return "" if value is None else (f"{value:.6f}" if isinstance(value, float) else value)
 
 
+def _run_config(
+    cfg: PretrainConfig, preprocessing: dict[str, Any], segmenter: Segmenter, initial: dict[str, Encoder],
+    train_plans: Sequence[VideoPlan], val_plans: Sequence[VideoPlan], pos_weight: torch.Tensor,
+) -> dict[str, Any]:
+    """The settings, inputs and window counts of a pretraining run, as `config.json` and every checkpoint record them."""
+    return {
+        "model": "concat",
+        "pretrain": cfg.to_dict(),
+        "preprocessing": preprocessing,
+        "pedestrian_margin": float(cfg.pedestrian_margin),
+        "context": "context_mask_image of every segmenter object of the frame over the whole frame",
+        "segmenter": segmenter.identity,
+        "init": {role: {"identity": e.identity, "weights": e.weights} for role, e in initial.items()},
+        "train_windows": sum(len(p.windows) for p in train_plans),
+        "val_windows": sum(len(p.windows) for p in val_plans),
+        "train_videos": [p.video.video_id for p in train_plans],
+        "val_videos": [p.video.video_id for p in val_plans],
+        "pos_weight": float(pos_weight),
+        "torch": str(torch.__version__),
+    }
+
+
 def run_pretrain(cfg: PretrainConfig) -> Path:
     """Train the concat model on the train split and write `cfg.out/encoders.pt` (returned),
     `config.json` and `metrics.csv`."""
@@ -417,21 +439,7 @@ def run_pretrain(cfg: PretrainConfig) -> Path:
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     pos_weight = torch.tensor(_positive_weight(train_plans), dtype=torch.float32, device=device)
 
-    run_config: dict[str, Any] = {
-        "model": "concat",
-        "pretrain": cfg.to_dict(),
-        "preprocessing": preprocessing,
-        "pedestrian_margin": float(cfg.pedestrian_margin),
-        "context": "context_mask_image of every segmenter object of the frame over the whole frame",
-        "segmenter": segmenter.identity,
-        "init": {role: {"identity": e.identity, "weights": e.weights} for role, e in initial.items()},
-        "train_windows": sum(len(p.windows) for p in train_plans),
-        "val_windows": sum(len(p.windows) for p in val_plans),
-        "train_videos": [p.video.video_id for p in train_plans],
-        "val_videos": [p.video.video_id for p in val_plans],
-        "pos_weight": float(pos_weight),
-        "torch": str(torch.__version__),
-    }
+    run_config = _run_config(cfg, preprocessing, segmenter, initial, train_plans, val_plans, pos_weight)
     try:
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / CONFIG_FILE, run_config)
