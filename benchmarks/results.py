@@ -63,6 +63,11 @@ MODELS = {
     "boosted": ["--model", "boosted"],
     "concat": ["--model", "concat", "--epochs", "6"],
 }
+ORIENTATION = ["--appearance", "orientation", "--hide-appearance"]
+"""The appearance rows' extra options: annotated body orientation (JAAD's pose flags, a pose estimator's
+stand-in) beside the boxes, every fold also scored with it hidden."""
+APPEARANCE_MODELS = ("graph", "boosted_switching")
+"""The models run with orientation too, each beside itself without it and the two beside each other."""
 EXTRA = {"paper_h60_graph": ["--protocol", "paper", "--horizon", "60", *GRAPH_PAPER],
          "paper_h30_graph_paper_recipe": ["--protocol", "paper", "--horizon", "30", "--model", "graph", "--recipe",
                                           "paper", "--epochs", "6"]}
@@ -79,8 +84,10 @@ NAMES = {"accuracy_mean": "accuracy (mean over future frames)", "auc": "AUC", "o
          "auc_benchmark": "AUC (benchmark)", "f1": "F1", "accuracy": "accuracy"}
 COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
 README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
-LONGEST_FIRST = ("benchmark_all_graph", "paper_h30_boosted_switching", "paper_h90_boosted_switching",
-                 "benchmark_all_concat", "benchmark_all_boosted_switching")
+LONGEST_FIRST = ("benchmark_all_graph", "benchmark_all_graph_orientation", "paper_h30_boosted_switching",
+                 "paper_h90_boosted_switching", "paper_h30_boosted_switching_orientation",
+                 "paper_h90_boosted_switching_orientation", "benchmark_all_concat", "benchmark_all_boosted_switching",
+                 "benchmark_all_boosted_switching_orientation")
 """The cross-validations that took longest (JAAD_all's graph model alone about a sixth of the whole), started
 first so that the jobs finish close together; the rest follow in table order."""
 
@@ -107,7 +114,9 @@ def runs(reduced: bool) -> dict[str, list[str]]:
                 "paper_h30_boosted": [*small, "--model", "boosted"]}
     table = {f"{protocol}_{model}": [*args, *_recipe(MODELS[model], protocol)] for protocol, args in PROTOCOLS.items()
              for model in MODELS}
-    return {**table, **EXTRA}
+    oriented = {f"{protocol}_{model}_orientation": [*args, *_recipe(MODELS[model], protocol), *ORIENTATION]
+                for protocol, args in PROTOCOLS.items() for model in APPEARANCE_MODELS}
+    return {**table, **oriented, **EXTRA}
 
 
 def _recipe(options: list[str] | dict[str, list[str]], protocol: str) -> list[str]:
@@ -153,6 +162,64 @@ def paired_differences(results: dict[str, dict[str, Any]], folder: Path, draws: 
                 other = compare.load_pooled(folder / "cv" / f"{protocol}_{model}.json")
                 found[f"{protocol}_{model}"] = compare.paired(graph, other, draws=draws)
     return found
+
+
+def orientation_pairs(results: dict[str, dict[str, Any]], folder: Path, draws: int) -> dict[str, dict[str, Any]]:
+    """`<protocol>_<model>_orientation` -> that model with orientation minus itself without (paired), and
+    `<protocol>_graph_orientation-boosted_switching_orientation` -> the graph model minus boosted_switching,
+    both with orientation."""
+    found = {}
+
+    def load(name: str) -> Any:
+        return compare.load_pooled(folder / "cv" / f"{name}.json")
+
+    for protocol in HEADLINE:
+        for model in APPEARANCE_MODELS:
+            name = f"{protocol}_{model}_orientation"
+            if name in results and f"{protocol}_{model}" in results:
+                found[name] = compare.paired(load(name), load(f"{protocol}_{model}"), draws=draws)
+        graph, other = f"{protocol}_graph_orientation", f"{protocol}_boosted_switching_orientation"
+        if graph in results and other in results:
+            found[f"{graph}-boosted_switching_orientation"] = compare.paired(load(graph), load(other), draws=draws)
+    return found
+
+
+def hidden_cell(result: dict[str, Any], key: str) -> str:
+    """A row's figure with the appearance flags hidden at scoring (`cv --hide-appearance`)."""
+    hidden = result.get("hidden")
+    return "-" if not hidden else cell(hidden, key)
+
+
+def orientation_table(results: dict[str, dict[str, Any]], pairs: dict[str, dict[str, Any]]) -> str:
+    """The README's second table: each protocol's graph model and boosted_switching with annotated body
+    orientation, the paired gain over the same model without it, the graph model's lead over boosted_switching
+    with the same inputs, and the graph row's figure with orientation hidden at scoring."""
+    lines: list[str] = []
+    for family in ("paper", "benchmark"):
+        protocols = [protocol for protocol in HEADLINE if protocol.startswith(family)]
+        keys = HEADLINE[protocols[0]]
+        middle = NAMES.get(keys[1], keys[1])
+        rows = []
+        for protocol in protocols:
+            for model in APPEARANCE_MODELS:
+                result = results.get(f"{protocol}_{model}_orientation")
+                if result is None:
+                    continue
+                gain = difference_cell(pairs.get(f"{protocol}_{model}_orientation"), keys[1])
+                lead = (difference_cell(pairs.get(f"{protocol}_graph_orientation-boosted_switching_orientation"),
+                                        keys[1]) if model == "graph" else "")
+                rows.append(f"| {TITLES[protocol]} | {model} + orientation | "
+                            + " | ".join(cell(result, key) for key in keys)
+                            + f" | {gain} | {lead} | {hidden_cell(result, keys[0])} |")
+        if rows:
+            lines += ["", "| protocol | model | " + " | ".join(NAMES.get(key, key) for key in keys)
+                      + f" | minus the model without, {middle} (paired) | graph - boosted_switching, {middle} "
+                      f"(paired) | {NAMES.get(keys[0], keys[0])}, orientation hidden |",
+                      "|---|---|" + "---|" * (len(keys) + 3), *rows]
+    if not lines:
+        return ""
+    return ("With annotated body orientation (JAAD's per-frame pose flags `--appearance orientation`, standing in "
+            "for a pose estimator on the pedestrian's crop):\n" + "\n".join(lines).strip())
 
 
 def difference_cell(comparison: dict[str, Any] | None, key: str) -> str:
@@ -369,8 +436,9 @@ def main(argv: list[str] | None = None) -> None:
     total = sum(result.get("seconds", 0.0) for result in results.values())
     written = figures(results, args.docs / "figures", args.out)
     pairs = paired_differences(results, args.out, args.bootstrap)
+    oriented = orientation_pairs(results, args.out, args.bootstrap)
     (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced, pairs))
-    table = headline(results, pairs)
+    table = "\n\n".join(part for part in (headline(results, pairs), orientation_table(results, oriented)) if part)
     if str(args.readme) != "none":
         update_readme(args.readme, table)
     summary = {"seconds": seconds, "total_seconds": round(total, 1), "figures": written,

@@ -258,7 +258,12 @@ def _write_jaad_video(root: Path, video_id: str, number: int, scene: Scene, foot
     _write_xml(root / "annotations" / f"{video_id}.xml", annotations)
     _write_xml(root / "annotations_attributes" / f"{video_id}_attributes.xml", attributes_root)
     _write_xml(root / "annotations_appearance" / f"{video_id}_appearance.xml", appearance_root)
+    _write_jaad_frame_context(root, video_id, scene, footage)
+    return {"n_frames": scene.n_frames, "light_plan": scene.light_plan, "track_counts": counts, **stats}
 
+
+def _write_jaad_frame_context(root: Path, video_id: str, scene: Scene, footage: Footage) -> None:
+    """A synthetic JAAD video's traffic and vehicle files: one record per frame, as JAAD writes them."""
     traffic = ET.Element("traffic_scene")
     ET.SubElement(traffic, "road_type").text = "street"
     light_id, crosswalk_id = _static_id(scene, "traffic_light"), _static_id(scene, "crosswalk")
@@ -277,7 +282,6 @@ def _write_jaad_video(root: Path, video_id: str, number: int, scene: Scene, foot
     for t in range(scene.n_frames):
         ET.SubElement(vehicle, "frame", {"action": _ego_action(scene, t), "id": str(t)})
     _write_xml(root / "annotations_vehicle" / f"{video_id}_vehicle.xml", vehicle)
-    return {"n_frames": scene.n_frames, "light_plan": scene.light_plan, "track_counts": counts, **stats}
 
 
 def _static_id(scene: Scene, kind: str) -> int | None:
