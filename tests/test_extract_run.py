@@ -357,7 +357,7 @@ def test_real_full_disk_at_assembly_keeps_the_old_cache_and_every_part(
     before = old.read_bytes(), index_path(old).read_bytes()
     Path(f"{out}.tmp").symlink_to("/dev/full")
     with pytest.raises(InputError, match="No space left on device") as error:
-        run_features(cfg(small_jaad_root, out))
+        run_features(cfg(small_jaad_root, out, overwrite=True))
     assert str(out) in str(error.value) and "\n" not in str(error.value)
     assert (out.read_bytes(), index_path(out).read_bytes()) == before
     with open_cache(out) as cache:
@@ -365,7 +365,7 @@ def test_real_full_disk_at_assembly_keeps_the_old_cache_and_every_part(
     assert not os.path.lexists(f"{out}.tmp") and Path("/dev/full").exists()
     assert len(list(parts_dir(out).glob("*.h5"))) == len(jaad.list_videos(small_jaad_root))
     calls = count_calls(monkeypatch)
-    run_features(cfg(small_jaad_root, out))
+    run_features(cfg(small_jaad_root, out, overwrite=True))
     assert calls == [] and out.read_bytes() == clean_cache.read_bytes()
 
 

@@ -34,6 +34,7 @@ from stipgraph.extract.appearance import group_arrays
 from stipgraph.extract.config import (
     FeaturesConfig,
     check_mode_options,
+    check_visual_options,
     check_shard,
     config_json,
     reader_options,
@@ -156,6 +157,7 @@ def run_features(cfg: FeaturesConfig) -> Path:
     if not video_ids:
         raise InputError(f"shard {shard[0]}/{shard[1]} has no videos: only {len(selection)} are selected", cfg.root)
     if cfg.mode == "visual":
+        check_visual_options(cfg)  # the options' own errors first, then whether the clips they read are there
         refuse_missing_clips(reader, cfg.root, video_ids)
     mode = feature_mode(cfg)  # after the checks above: visual mode may download encoder weights
     splits = reader.read_splits(cfg.root, cfg.split_type)
