@@ -198,7 +198,7 @@ def test_a_failed_retrain_puts_the_previous_run_back(split_cache, tmp_path):
         train.run(config(split_cache, tmp_path, epochs=2, lr=1e30, grad_clip=0.0))
     assert "nothing kept" not in str(error.value)
     assert run_files(tmp_path) == before and not (tmp_path / REPLACED_DIR).exists()
-    with pytest.raises(InputError, match="cannot initialise from this run"):
+    with pytest.raises(InputError, match="no_such_run: not a readable checkpoint"):
         train.run(config(split_cache, tmp_path, epochs=1, init=str(tmp_path / "no_such_run")))
     assert run_files(tmp_path) == before and not (tmp_path / REPLACED_DIR).exists()
     assert load_run(tmp_path).epoch == 1
