@@ -67,12 +67,16 @@ def choices_of(cls: type, name: str) -> tuple[Any, ...]:
     return next(f.metadata.get("choices", ()) for f in dataclasses.fields(cls) if f.name == name)
 
 
-def default_of(cls: type, name: str) -> Any:
-    """The default of field `name` of `cls` (None where it has none)."""
-    found = next(f for f in dataclasses.fields(cls) if f.name == name)
+def field_default(found: dataclasses.Field) -> Any:
+    """A dataclass field's default, its factory's value, or None where it has neither."""
     if found.default is not dataclasses.MISSING:
         return found.default
     return None if found.default_factory is dataclasses.MISSING else found.default_factory()
+
+
+def default_of(cls: type, name: str) -> Any:
+    """The default of field `name` of `cls` (None where it has none)."""
+    return field_default(next(f for f in dataclasses.fields(cls) if f.name == name))
 
 
 def check_choices(config: Any) -> None:

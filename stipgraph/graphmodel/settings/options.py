@@ -13,7 +13,7 @@ from typing import Any, Sequence
 from stipgraph.errors import InputError
 from stipgraph.graphmodel.scoring.calibrate import check_calibration
 from stipgraph.graphmodel.settings import registry
-from stipgraph.graphmodel.settings.config import OPTION, TrainConfig, fields_with
+from stipgraph.graphmodel.settings.config import OPTION, TrainConfig, field_default, fields_with
 from stipgraph.graphmodel.settings.model import settable_fields
 from stipgraph.graphmodel.settings.recipes import applicable, recipe_settings
 from stipgraph.location_protocol import parse_trapezoid
@@ -24,14 +24,6 @@ def _fields(spec: registry.ModelSpec) -> tuple[dict[str, dataclasses.Field], dic
     settable = set(settable_fields(spec.config))
     architecture = {f.name: f for f in dataclasses.fields(spec.config) if f.name in settable}
     return training, architecture
-
-
-def _default(field: dataclasses.Field) -> Any:
-    if field.default is not dataclasses.MISSING:
-        return field.default
-    if field.default_factory is not dataclasses.MISSING:
-        return field.default_factory()
-    return None
 
 
 def _annotation(field: dataclasses.Field) -> str:
@@ -60,7 +52,7 @@ def parse_value(item: str, field: dataclasses.Field, text: str) -> Any:
     """A `--set` VALUE parsed as its field's type (booleans: true/false; tuples: comma-separated or a JSON
     list; paths: the text; dicts and other None-default fields: JSON, or the text itself; null: None where
     the field may be None)."""
-    default = _default(field)
+    default = field_default(field)
     kind = _annotation(field)
     try:
         if isinstance(default, bool):
@@ -128,7 +120,7 @@ def train_config(overrides: Sequence[str] = (), flags: dict[str, str] | None = N
     spec = registry.get(model)
     training, architecture_fields = _fields(spec)
     options.update(parse_overrides(overrides, model, set(options), flags))
-    protocol = (options.get("protocol") or _default(training["protocol"])) if "protocol" in training else None
+    protocol = (options.get("protocol") or field_default(training["protocol"])) if "protocol" in training else None
     given = {**(options.get("architecture") or {}), **options}
     try:
         chosen = recipe_settings(recipe, model, protocol) if protocol else {}

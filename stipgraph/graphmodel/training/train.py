@@ -324,6 +324,11 @@ class _Trainer:
     def main(self) -> bool:
         return self.context.is_main
 
+    @property
+    def patience(self) -> int:
+        """Epochs without a better val score before an early stop; 0 (never) when val is fitted on too."""
+        return self.cfg.patience if self.cfg.selects_on_val else 0
+
 
 @dataclasses.dataclass
 class _Progress:
@@ -373,9 +378,8 @@ def _start_fresh(run: _Trainer, asked: TrainConfig, log: Any) -> _Progress:
             (out / stale).unlink(missing_ok=True)
         write_json_atomic(out / CONFIG_FILE, run_config)
     held_out = f"{len(val_set)} val" if val_set is not None else "no val (fitted on train and val)"
-    patience = cfg.patience if cfg.selects_on_val else 0
     log(f"start: seed {cfg.seed}, {len(train_set)} train / {held_out} windows, {cfg.epochs} epochs, "
-        f"lr {cfg.lr} ({cfg.lr_schedule}), patience {patience or 'off'}{run.context.describe()}"
+        f"lr {cfg.lr} ({cfg.lr_schedule}), patience {run.patience or 'off'}{run.context.describe()}"
         + (" (resume asked, but no last.pt: started afresh)" if cfg.resume else ""))
     if cfg.init is not None:
         _initialise(run.model, cfg.init, log)
@@ -426,8 +430,7 @@ def _run_epoch(run: _Trainer, progress: _Progress, epoch: int, network: torch.nn
         run.scheduler.step(val_loss if val_loss is not None else train_loss)
     elif run.scheduler is not None:
         run.scheduler.step()
-    patience = cfg.patience if cfg.selects_on_val else 0
-    progress.stopped_early = bool(patience) and progress.epochs_since_best >= patience
+    progress.stopped_early = bool(run.patience) and progress.epochs_since_best >= run.patience
     progress.finished = progress.stopped_early or epoch == cfg.epochs
     row = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
            **{f"val_{name}": val.get(name) for name in task.val_columns}, "lr": lr,
