@@ -130,18 +130,25 @@ def _check_offset(value: Any, record: str) -> None:
         raise InputError(f"x_offset {value!r} is not a finite number of pixels", record=record)
 
 
+def _records(items: Any, name: str, kind: type, frame: int) -> list[Any]:
+    """`items` as a list of `kind` records, else an InputError naming the frame and what `name` holds instead."""
+    if isinstance(items, (str, bytes, Mapping)) or not isinstance(items, Iterable):
+        raise InputError(f"{name} is {type(items).__name__}, expected a list of {kind.__name__}",
+                         record=f"frame {frame}")
+    records = list(items)
+    for index, item in enumerate(records):
+        if not isinstance(item, kind):
+            raise InputError(f"{name}[{index}] is a {type(item).__name__}, not a {kind.__name__}",
+                             record=f"frame {frame}")
+    return records
+
+
 def check_pedestrians(pedestrians: Any, frame: int, width: int, height: int) -> list[tuple[Pedestrian, np.ndarray]]:
     """The frame's pedestrians with their boxes as the readers take them (one entirely outside the image is
     left out): Pedestrian records, distinct non-empty string track ids, occlusion 0, 1 or 2, finite x
     offsets and boxes, else an InputError naming the frame and the pedestrian."""
-    if isinstance(pedestrians, (str, bytes, Mapping)) or not isinstance(pedestrians, Iterable):
-        raise InputError(f"pedestrians is {type(pedestrians).__name__}, expected a list of Pedestrian",
-                         record=f"frame {frame}")
     kept, seen = [], set()
-    for index, pedestrian in enumerate(pedestrians):
-        if not isinstance(pedestrian, Pedestrian):
-            raise InputError(f"pedestrians[{index}] is a {type(pedestrian).__name__}, not a Pedestrian",
-                             record=f"frame {frame}")
+    for pedestrian in _records(pedestrians, "pedestrians", Pedestrian, frame):
         record = f"frame {frame} pedestrian {pedestrian.track_id!r}"
         if not isinstance(pedestrian.track_id, str) or not pedestrian.track_id:
             raise InputError("track id must be a non-empty string", record=record)
@@ -230,13 +237,8 @@ def check_objects(objects: Any, frame: int, width: int, height: int,
     """The frame's objects with their boxes as the readers take them and their class ids (an object entirely
     outside the image is left out): FrameObject records of known kinds, track ids None or distinct non-empty
     strings, finite x offsets and boxes, else an InputError naming the frame and the object."""
-    if isinstance(objects, (str, bytes, Mapping)) or not isinstance(objects, Iterable):
-        raise InputError(f"objects is {type(objects).__name__}, expected a list of FrameObject",
-                         record=f"frame {frame}")
     kept, seen = [], set()
-    for index, obj in enumerate(objects):
-        if not isinstance(obj, FrameObject):
-            raise InputError(f"objects[{index}] is a {type(obj).__name__}, not a FrameObject", record=f"frame {frame}")
+    for index, obj in enumerate(_records(objects, "objects", FrameObject, frame)):
         record = f"frame {frame} object {obj.track_id if obj.track_id is not None else index}"
         if obj.track_id is not None:
             if not isinstance(obj.track_id, str) or not obj.track_id:
