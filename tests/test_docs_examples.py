@@ -69,7 +69,7 @@ def test_the_demo_names_its_outputs_and_what_to_run_next(clone):
     assert any(line.startswith("reusing the JAAD annotations") for line in second)
     start = first.index("Next, paste any of these (they use the paths above):")
     commands = [line.strip() for line in first[start + 1:start + 4]]
-    assert [shlex.split(c)[1] if "stipgraph" in shlex.split(c)[0] else "python" for c in commands] == [
+    assert [shlex.split(c)[1] if Path(shlex.split(c)[0]).name == "stipgraph" else "python" for c in commands] == [
         "predict", "export", "python"]
     for command in commands:
         result = subprocess.run(command, shell=True, cwd=folder, env=environment(), capture_output=True, text=True,
