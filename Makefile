@@ -1,5 +1,6 @@
 # stipgraph: `make demo` runs the pipeline on bundled JAAD annotations; `make test` runs the tests,
-# `make test-fast` all but the slow ones, `make lint` ruff over the code, tests and benchmarks.
+# `make test-fast` all but the slow ones (both on TEST_WORKERS processes), `make lint` ruff over the code,
+# tests and benchmarks.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,6 +9,9 @@ ROOT ?=
 OUT ?= out
 MODE ?= geometry
 PYTEST_ARGS ?=
+# Test files run on this many processes side by side (pytest-xdist; one file's tests stay on one process).
+TEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 .PHONY: install lint test test-fast demo features results bench clean
 
@@ -23,11 +27,11 @@ lint: install
 	$(BIN)/ruff check stipgraph tests benchmarks
 
 test: install
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(PYTEST) $(PYTEST_ARGS)
 
 # The suite without the tests marked slow (end-to-end runs, the fuzz campaign, the benchmarks' own tests).
 test-fast: install
-	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PYTEST) -m "not slow" $(PYTEST_ARGS)
 
 demo: install
 	$(BIN)/stipgraph demo --out $(OUT)/demo
