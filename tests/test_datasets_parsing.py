@@ -18,8 +18,11 @@ from stipgraph.datasets import jaad, pie, stip
 from stipgraph.datasets.synth import generate
 from stipgraph.errors import InputError
 
-BAD_NUMBERS = {"1_0": "not a number", "nan": "not a finite number", "inf": "not a finite number", "": "not a number"}
-"""A bad number as the file writes it -> what every reader says of it (float() reads '1_0' as 10)."""
+BAD_NUMBERS = {"1_0": "not a number", "nan": "not a finite number", "inf": "not a finite number", "": "not a number",
+               "\u0663": "not a number"}
+"""A bad number as the file writes it -> what every reader says of it (float() reads '1_0' as 10 and the
+Arabic-Indic digit three as 3.0)."""
+BAD_IDS = ["underscore", "nan", "inf", "empty", "non-ascii-digit"]
 
 BAD_WORD = "no-such-word"
 PIE_VIDEO = "set01_video_0001"
@@ -83,7 +86,7 @@ def _rejects(read: Callable[[], Any], path: Path, needle: str) -> InputError:
 # ---------------------------------------------------------------- numbers
 
 
-@pytest.mark.parametrize("bad", list(BAD_NUMBERS), ids=["underscore", "nan", "inf", "empty"])
+@pytest.mark.parametrize("bad", list(BAD_NUMBERS), ids=BAD_IDS)
 @pytest.mark.parametrize("attribute", ["xtl", "frame"])
 def test_jaad_refuses_bad_numbers(sources, tmp_path, bad, attribute):
     root = _copy(sources, "jaad", tmp_path)
@@ -93,7 +96,7 @@ def test_jaad_refuses_bad_numbers(sources, tmp_path, bad, attribute):
     _rejects(lambda: jaad.read_video(root, "video_0001"), path, f"{attribute} is {bad!r}, {needle}")
 
 
-@pytest.mark.parametrize("bad", list(BAD_NUMBERS), ids=["underscore", "nan", "inf", "empty"])
+@pytest.mark.parametrize("bad", list(BAD_NUMBERS), ids=BAD_IDS)
 @pytest.mark.parametrize("kind, attribute", [("annotations", "xtl"), ("annotations", "frame"), ("vehicle", "accX")])
 def test_pie_refuses_bad_numbers(sources, tmp_path, bad, kind, attribute):
     root = _copy(sources, "pie", tmp_path)
@@ -103,8 +106,8 @@ def test_pie_refuses_bad_numbers(sources, tmp_path, bad, kind, attribute):
     _rejects(lambda: pie.read_video(root, PIE_VIDEO), path, f"{attribute} is {bad!r}, {needle}")
 
 
-@pytest.mark.parametrize("bad, shown", [("1_0", "'1_0'"), (float("nan"), "nan"), (float("inf"), "inf"), ("", "''")],
-                         ids=["underscore", "nan", "inf", "empty"])
+@pytest.mark.parametrize("bad, shown", [("1_0", "'1_0'"), (float("nan"), "nan"), (float("inf"), "inf"), ("", "''"),
+                                        ("\u0663", "'\u0663'")], ids=BAD_IDS)
 def test_stip_refuses_bad_numbers(sources, tmp_path, bad, shown):
     root = _copy(sources, "stip", tmp_path)
     path = _edit_stip_box(root, bad)

@@ -284,6 +284,12 @@ def test_bad_segments_line(root):
         stip.read_segments(root, SEQ)
 
 
+def test_a_mapping_key_that_is_a_digit_but_not_a_number_is_one_line(root):
+    (root / SEQ / "mapping_idx00.pkl").write_bytes(pickle.dumps({"\u00b2": 3, 1: 2}))
+    with pytest.raises(InputError, match="is not a pair of frame indices"):
+        stip.read_video(root, SEQ, source="raw")
+
+
 def test_unsafe_or_corrupt_pickles_are_refused(root):
     class Exploit:
         def __reduce__(self):

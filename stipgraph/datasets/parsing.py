@@ -74,12 +74,13 @@ def parse_xml(path: Path, root_tag: str | None) -> ET.Element:
 
 
 def _text_to_float(value: str | None, path: Path, record: str, name: str) -> float:
-    """float() of an XML value, refusing what float() reads but no annotation writes: underscores ('1_0')."""
+    """float() of an XML value, refusing what float() reads but no annotation writes: underscores ('1_0') and
+    digits other than ASCII ones (float() reads the Arabic-Indic three as 3.0)."""
     try:
         number = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         raise InputError(f"{name} is {show(value)}, not a number", path, record) from None
-    if "_" in str(value):
+    if "_" in str(value) or not str(value).isascii():
         raise InputError(f"{name} is {show(value)}, not a number", path, record)
     return number
 

@@ -261,7 +261,8 @@ def read_mapping(root: Path, seq: str, camera: str) -> dict[int, int] | None:
     for key, value in mapping.items():
         record = f"key {show(key)}"
         if isinstance(key, bool) or isinstance(value, bool) or not all(
-                isinstance(v, (int, np.integer)) or (isinstance(v, str) and v.strip().isdigit()) for v in (key, value)):
+                isinstance(v, (int, np.integer)) or (isinstance(v, str) and v.strip().isascii() and v.strip().isdigit())
+                for v in (key, value)):
             raise InputError(f"entry {show(key)}: {show(value)} is not a pair of frame indices", path, record)
         index, frame = int(key), int(value)
         if not (0 <= index < MAX_FRAMES and 0 <= frame < MAX_FRAMES):

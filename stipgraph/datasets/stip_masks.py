@@ -119,7 +119,7 @@ def instance_frames(root: Path, seq: str) -> list[int]:
     frames = set()
     for path in folder.glob("*/*_segm.npy"):
         stem = path.name[: -len("_segm.npy")]
-        if stem.isdigit():
+        if stem.isascii() and stem.isdigit():  # '²' is a digit int() refuses
             frames.add(int(stem) - 1)
     return sorted(frames)
 
