@@ -288,3 +288,31 @@ def test_runs_and_cvs_recorded_before_the_setting_resume(tiny_cache, tmp_path):
     other = dict(identity, train=dict(identity["train"], appearance="orientation"))
     with pytest.raises(InputError, match="other options"):
         cross_validation._open_folder(config, other)
+
+
+def test_the_dropout_of_runs_that_read_no_appearance_is_no_change(tiny_cache, tmp_path):
+    """A run or cv recorded with the old default dropout (0.3) and no appearance resumes under the new one (0.5):
+    the dropout hides nothing there. With orientation, the same two dropouts are other options."""
+    from stipgraph.graphmodel.experiments import cv as cross_validation
+    from stipgraph.graphmodel.settings.config import CVConfig
+    from stipgraph.graphmodel.training import train
+
+    run_dir = train_run(tiny_cache, tmp_path / "run", model="gru_boxes", appearance_dropout=0.3)
+    summary = train.run(train_config(cache=tiny_cache, out=run_dir, model="gru_boxes", obs_frames=OBS,
+                                     horizon_frames=HORIZON, epochs=1, batch_size=32, hidden_size=16, edge_dim=8,
+                                     num_threads=1, progress=False, resume=True))
+    assert summary["resumed_from"] == 1
+    settings = train_config(cache=tiny_cache, out=tmp_path / "folds", model="boosted").resolved()
+    assert settings.appearance_dropout == 0.5
+    config = CVConfig(train=settings, json_out=tmp_path / "cv.json", out=tmp_path / "folds")
+    identity = {**cross_validation._identity(config, settings), "cache": {}}
+    (tmp_path / "folds" / "r0_f0").mkdir(parents=True)
+    (tmp_path / "folds" / "r0_f0" / "oof.npz").write_bytes(b"")  # a finished fold
+    older = dict(identity, train=dict(identity["train"], appearance_dropout=0.3))
+    (tmp_path / "folds" / "cv_config.json").write_text(json.dumps(older))
+    assert cross_validation._open_folder(config, identity) == tmp_path / "folds"
+    oriented = dict(identity, train=dict(identity["train"], appearance="orientation"))
+    (tmp_path / "folds" / "cv_config.json").write_text(json.dumps(dict(older, train=dict(older["train"],
+                                                                                      appearance="orientation"))))
+    with pytest.raises(InputError, match="other options"):
+        cross_validation._open_folder(config, oriented)

@@ -43,6 +43,7 @@ from stipgraph.graphmodel.settings.config import (
     CVConfig,
     TrainConfig,
     fields_with,
+    inert_settings,
     with_new_defaults,
 )
 from stipgraph.io import canonical_json, write_atomic, write_json_atomic
@@ -94,7 +95,7 @@ def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
             recorded = stored["train"]
             filled = with_new_defaults(type(cfg.train), recorded)
             stored = {**stored, "train": {k: v for k, v in filled.items() if k in recorded or k in identity["train"]}}
-        if canonical_json(stored) == canonical_json(identity):
+        if canonical_json(_without_inert(stored, identity)) == canonical_json(_without_inert(identity, stored)):
             return folder
         if _fold_folders(folder, finished=True):
             raise InputError("holds folds of a cross-validation with other options; rerun with the same ones to "
@@ -104,6 +105,15 @@ def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
         (folder / POOLED_FILE).unlink(missing_ok=True)
     write_json_atomic(record, identity)
     return folder
+
+
+def _without_inert(record: Any, other: Any) -> Any:
+    """A cv record less the train settings inert in both it and `other` (`inert_settings`)."""
+    if not (isinstance(record, dict) and isinstance(record.get("train"), dict) and isinstance(other, dict)
+            and isinstance(other.get("train"), dict)):
+        return record
+    inert = inert_settings(record["train"], other["train"])
+    return {**record, "train": {k: v for k, v in record["train"].items() if k not in inert}}
 
 
 def _fold_folders(folder: Path, finished: bool) -> list[Path]:

@@ -111,6 +111,14 @@ def with_new_defaults(cls: type, stored: dict[str, Any]) -> dict[str, Any]:
     return {**missing, **stored}
 
 
+def inert_settings(stored: dict[str, Any], given: dict[str, Any]) -> set[str]:
+    """Settings that change nothing in either of two recorded runs, so a resume need not match them: the
+    appearance dropout of runs that read no appearance (its default moved from 0.3 to 0.5)."""
+    if stored.get("appearance", "none") == "none" and given.get("appearance", "none") == "none":
+        return {"appearance_dropout"}
+    return set()
+
+
 def config_from_dict(cls: type[C], data: dict[str, Any]) -> C:
     """The inverse of `config_to_dict`; an unknown field is a ValueError naming it."""
     names = {f.name: f for f in dataclasses.fields(cls)}
@@ -295,7 +303,7 @@ class CrossingTrainConfig(TrainConfig):
     onset_weight: float = 1.0  # future loss weight of onset windows (not crossing at the last observed frame)
     switching_loss: str = setting("mixed", choices=SWITCHING_LOSSES)  # future_head switching: mixed (BCE of the mixture) | teacher (per branch)
     appearance: str = setting("none", choices=tuple(APPEARANCE_CHOICES))  # per-box flags the pedestrian node reads (APPEARANCE_CHOICES)
-    appearance_dropout: float = 0.3  # training: chance that a window's appearance groups are all hidden (unknown)
+    appearance_dropout: float = 0.5  # training: chance that a window's appearance groups are all hidden (unknown)
 
     @property
     def protocol_name(self) -> str:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from stipgraph.errors import InputError
-from stipgraph.graphmodel.settings.config import RUNTIME, TrainConfig, fields_with, with_new_defaults
+from stipgraph.graphmodel.settings.config import RUNTIME, TrainConfig, fields_with, inert_settings, with_new_defaults
 from stipgraph.graphmodel.training import rundir
 
 LAST_FORMAT = 1
@@ -54,7 +54,7 @@ class ResumeState:
         """Refuse a resume whose settings (all but the runtime ones) or cache differ from the interrupted run's
         (a setting `config_class` gained since that run started counts at its default)."""
         stored = with_new_defaults(config_class, self.config["train"])
-        runtime = set(fields_with(TrainConfig, RUNTIME))
+        runtime = set(fields_with(TrainConfig, RUNTIME)) | inert_settings(stored, train_dict)
         changed = sorted(key for key in set(stored) | set(train_dict)
                          if key not in runtime and stored.get(key) != train_dict.get(key))
         if changed:
