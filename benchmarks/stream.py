@@ -42,8 +42,8 @@ from stipgraph.graphmodel.models.online import OnlineGraphStep  # noqa: E402
 from stipgraph.graphmodel.settings.config import APPEARANCE_CHOICES  # noqa: E402
 from stipgraph.graphmodel.settings.model import ModelConfig, settable_fields  # noqa: E402
 from stipgraph.graphmodel.settings.recipes import recipe_settings  # noqa: E402
-from stipgraph.graphmodel.tasks.appearance import appearance_columns, appearance_width  # noqa: E402
-from stipgraph.online.inputs import ORIENTATIONS, Pedestrian, pedestrian_flags  # noqa: E402
+from stipgraph.graphmodel.tasks.appearance import appearance_width  # noqa: E402
+from stipgraph.online.inputs import ORIENTATIONS, Pedestrian, pedestrian_columns  # noqa: E402
 from stipgraph.online.runtime import OnnxRuntimeStep  # noqa: E402
 
 DIMS = {"pedestrian_dim": 21, "context_dim": 17, "object_dim": 26}
@@ -134,7 +134,7 @@ class Runner:
         values = dict(self.frames[self.tick % len(self.frames)], row=self.rows, state=self.state,
                       box_history=self.history)
         if self.groups:  # the predictor's conversion: the pedestrians' flags as columns beside their features
-            columns = appearance_columns(pedestrian_flags(self.pedestrians, self.groups, self.tick))
+            columns = pedestrian_columns(self.pedestrians, self.groups, self.tick)
             width = columns.shape[1]
             values["pedestrian"] = torch.cat([values["pedestrian"][:, :-width], torch.from_numpy(columns)], dim=1)
         return tuple(values[name] for name in self.online.input_names)

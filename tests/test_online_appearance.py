@@ -18,7 +18,8 @@ from stipgraph.export import export
 from stipgraph.graphmodel.scoring.calibrate import apply_temperature
 from stipgraph.graphmodel.training import rundir
 from stipgraph.online import OnlinePredictor, Pedestrian
-from stipgraph.online.inputs import appearance_flags, orientation_flags
+from stipgraph.graphmodel.tasks.appearance import appearance_columns
+from stipgraph.online.inputs import appearance_flags, orientation_flags, pedestrian_columns
 from stipgraph.render import frame_objects
 
 torch.set_num_threads(1)
@@ -83,6 +84,25 @@ def test_window_buffer_with_orientation_equals_eval(tiny_cache, small_jaad_root,
     worst, predictor = worst_difference(run_dir, tiny_cache, small_jaad_root)
     assert not predictor.recurrent
     assert worst < 1e-5, worst
+
+
+def test_the_predictors_columns_are_the_runs_columns_of_the_same_flags():
+    """`pedestrian_columns` (words and None from a table, every frame) equals `appearance_columns` of the flags
+    as the cache holds them, for words, None, four flags and appearance mappings; a bad value names the pedestrian."""
+    from stipgraph.cache.schema import APPEARANCE_FIELDS
+
+    mapping = {name: index % 2 for index, name in enumerate(APPEARANCE_FIELDS)}
+    pedestrians = [Pedestrian("a", (0, 0, 1, 1), orientation="left"), Pedestrian("b", (0, 0, 1, 1)),
+                   Pedestrian("c", (0, 0, 1, 1), orientation=(0, 1, 0, 0), appearance=mapping),
+                   Pedestrian("d", (0, 0, 1, 1), orientation="front", appearance=None)]
+    for groups in (("orientation",), ("orientation", "appearance")):
+        flags = [np.stack([orientation_flags(p.orientation, "r") for p in pedestrians])]
+        if "appearance" in groups:
+            flags.append(np.stack([appearance_flags(p.appearance, "r") for p in pedestrians]))
+        np.testing.assert_array_equal(pedestrian_columns(pedestrians, groups, 3), appearance_columns(flags))
+    assert pedestrian_columns([], ("orientation",), 3).shape == (0, 5)
+    with pytest.raises(InputError, match="frame 3 pedestrian 'e'.*not one of front"):
+        pedestrian_columns([*pedestrians, Pedestrian("e", (0, 0, 1, 1), orientation="up")], ("orientation",), 3)
 
 
 def test_orientation_words_and_flags():

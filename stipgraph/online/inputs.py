@@ -218,17 +218,41 @@ def appearance_flags(appearance: Mapping[str, int] | None, record: str) -> np.nd
     return _binary_flags([appearance[name] for name in APPEARANCE_FIELDS], APPEARANCE_FIELDS, "appearance", record)
 
 
-GROUP_FLAGS = {"orientation": lambda p, record: orientation_flags(p.orientation, record),
-               "appearance": lambda p, record: appearance_flags(p.appearance, record)}
-"""Group name (APPEARANCE_GROUPS) -> the flags of one `Pedestrian` for it."""
+def _columns(flags: np.ndarray) -> np.ndarray:
+    """One box's flags (F,) int8, -1 unknown -> its appearance columns (F + 1,) float32, `tasks.appearance`'s
+    layout: the flags with unknown as 0, then known."""
+    return np.append(np.where(flags >= 0, flags, 0), flags.min() >= 0).astype(np.float32)
 
 
-def pedestrian_flags(pedestrians: Sequence[Pedestrian], groups: Sequence[str], frame: int) -> list[np.ndarray]:
-    """Per group of `groups`, the flags of every pedestrian: (P, F) int8, -1 where unknown, as the cache holds them."""
-    out = []
-    for group in groups:
-        rows = [GROUP_FLAGS[group](p, f"frame {frame} pedestrian {p.track_id!r}") for p in pedestrians]
-        out.append(np.stack(rows) if rows else np.zeros((0, len(APPEARANCE_GROUPS[group])), np.int8))
+_ORIENTATION_COLUMNS = {None: _columns(_UNKNOWN_ORIENTATION), **{word: _columns(row) for word, row in _ORIENTATION_ROWS.items()}}
+"""An orientation word (or None) -> its columns: what most frames of a stream give, read without arithmetic."""
+_UNKNOWN_APPEARANCE_COLUMNS = _columns(_UNKNOWN_APPEARANCE)
+
+
+def _group_columns(group: str, pedestrian: Pedestrian, frame: int) -> np.ndarray:
+    """The columns of one `Pedestrian` for one group (APPEARANCE_GROUPS), an InputError naming the frame and
+    the pedestrian where its value is not one the group takes."""
+    if group == "orientation":
+        value = pedestrian.orientation
+        if value is None or (isinstance(value, str) and value in _ORIENTATION_COLUMNS):
+            return _ORIENTATION_COLUMNS[value]
+        return _columns(orientation_flags(value, f"frame {frame} pedestrian {pedestrian.track_id!r}"))
+    if pedestrian.appearance is None:
+        return _UNKNOWN_APPEARANCE_COLUMNS
+    return _columns(appearance_flags(pedestrian.appearance, f"frame {frame} pedestrian {pedestrian.track_id!r}"))
+
+
+def pedestrian_columns(pedestrians: Sequence[Pedestrian], groups: Sequence[str], frame: int) -> np.ndarray:
+    """The appearance columns (P, width) float32 of every pedestrian for `groups`, as a run reads the cache's
+    flags (`tasks.appearance.appearance_columns`); every group's values of every pedestrian checked, group by
+    group, before anything is returned."""
+    sizes = [len(APPEARANCE_GROUPS[group]) + 1 for group in groups]
+    out = np.empty((len(pedestrians), sum(sizes)), dtype=np.float32)
+    start = 0
+    for group, size in zip(groups, sizes):
+        for row, pedestrian in enumerate(pedestrians):
+            out[row, start : start + size] = _group_columns(group, pedestrian, frame)
+        start += size
     return out
 
 

@@ -28,7 +28,6 @@ from stipgraph.errors import InputError
 from stipgraph.graphmodel.evaluation.evaluate import current_calibration
 from stipgraph.graphmodel.models.online import OnlineGraphStep, supports_online_step
 from stipgraph.graphmodel.scoring.calibrate import apply_temperature
-from stipgraph.graphmodel.tasks.appearance import appearance_columns
 from stipgraph.graphmodel.training import rundir
 from stipgraph.online.geometry import GeometryFeatures
 from stipgraph.online.inputs import (
@@ -39,7 +38,7 @@ from stipgraph.online.inputs import (
     check_frame_number,
     check_image_size,
     is_integer,
-    pedestrian_flags,
+    pedestrian_columns,
 )
 from stipgraph.online.runtime import OnnxRuntimeStep
 from stipgraph.online.window import WindowBuffer
@@ -201,14 +200,13 @@ class OnlinePredictor:
         """
         frame = check_frame_number(frame, self.last_frame)
         checked = self.features.check(frame, pedestrians, objects, context, image)
-        flags = pedestrian_flags([p for p, _ in checked.pedestrians], self.appearance, frame)  # before any change
+        columns = pedestrian_columns([p for p, _ in checked.pedestrians], self.appearance, frame)  # before any change
         present = {p.track_id for p, _ in checked.pedestrians}
         unseen = {track_id: frame - state.last_frame - (track_id in present) for track_id, state in self.tracks.items()}
         for track_id in [track_id for track_id, frames in unseen.items() if frames > self.patience]:
             self._drop(track_id)  # unseen for more than `patience` frames: gone (if back now, a new track)
         features = self.features.frame(checked)
         if self.appearance:
-            columns = appearance_columns(flags).reshape(len(checked.pedestrians), -1)
             features = dataclasses.replace(features, pedestrian=np.concatenate([features.pedestrian, columns], axis=1))
         self.last_frame = frame
         ids = [p.track_id for p, _ in checked.pedestrians]
