@@ -9,14 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from support.online_runs import train_run
+from support.online_runs import eval_probabilities, forecast_gap, train_run
 
 from stipgraph.cache.reader import open_cache
 from stipgraph.datasets import jaad
 from stipgraph.errors import InputError
 from stipgraph.export import export
-from stipgraph.graphmodel.scoring.calibrate import apply_temperature
-from stipgraph.graphmodel.training import rundir
 from stipgraph.online import OnlinePredictor, Pedestrian
 from stipgraph.graphmodel.tasks.appearance import appearance_columns
 from stipgraph.online.inputs import appearance_flags, orientation_flags, pedestrian_columns
@@ -31,16 +29,8 @@ def oriented_run(tiny_cache, tmp_path_factory):
     return train_run(tiny_cache, tmp_path_factory.mktemp("oriented"), appearance="orientation")
 
 
-def eval_probabilities(run_dir, cache_path, hidden=False):
-    loaded = rundir.load_run(run_dir)
-    with open_cache(cache_path) as cache:
-        samples = loaded.spec.task.sample_set(cache, "val", loaded.train)
-        logits = loaded.predict(samples.hidden_appearance() if hidden else samples, loaded.horizon)["future_logits"]
-    return {(w.video, w.track, w.stop - 1): apply_temperature(row, 1.0) for w, row in zip(samples.windows, logits)}
-
-
 def worst_difference(run_dir, cache_path, root, given=True, hidden=False):
-    expected = eval_probabilities(run_dir, cache_path, hidden)
+    expected = eval_probabilities(run_dir, cache_path, hidden=hidden)
     worst, compared, oriented = 0.0, 0, 0
     videos = sorted(video for video, split in jaad.read_splits(root).items() if split == "val")
     for video_id in videos:
@@ -56,11 +46,8 @@ def worst_difference(run_dir, cache_path, root, given=True, hidden=False):
             context = {name: values[frame] for name, values in video.context.items()}
             for track_id, forecast in predictor.update(frame, pedestrians, context=context).items():
                 found[(track_id, forecast.rows - 1)] = forecast
-        for (v, track, row), probabilities in expected.items():
-            if v == video_id:
-                assert found[(track, row)].complete
-                worst = max(worst, float(np.abs(found[(track, row)].probabilities - probabilities).max()))
-                compared += 1
+        gap, count = forecast_gap(expected, found, video_id)
+        worst, compared = max(worst, gap), compared + count
     assert compared == len(expected) > 0
     assert oriented > 0 or not given
     return worst, predictor

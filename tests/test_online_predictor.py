@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from support.online_runs import HORIZON, OBS, eval_probabilities, stream_video, train_run
+from support.online_runs import HORIZON, OBS, eval_probabilities, forecast_gap, stream_video, train_run
 
 import stipgraph
 from stipgraph.datasets import jaad, synth
@@ -102,10 +102,7 @@ def test_geometry_online_equals_eval_with_objects_and_ego_motion(dataset, seed, 
             context = {name: values[frame] for name, values in video.context.items()}
             for track_id, forecast in predictor.update(frame, pedestrians, objects, context).items():
                 found[(track_id, forecast.rows - 1)] = forecast
-        for (v, track, row), probabilities in expected.items():
-            if v == video_id:
-                assert found[(track, row)].complete
-                worst = max(worst, float(np.abs(found[(track, row)].probabilities - probabilities).max()))
+        worst = max(worst, forecast_gap(expected, found, video_id)[0])
     assert worst < 1e-5, worst
 
 

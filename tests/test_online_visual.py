@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from support.online_runs import eval_probabilities, frame_inputs
+from support.online_runs import eval_probabilities, forecast_gap, frame_inputs
 
 from stipgraph.cli import main
 from stipgraph.datasets import jaad, synth
@@ -52,11 +52,8 @@ def test_visual_online_equals_eval(visual_run):
             pedestrians, context = frame_inputs(video, frame)
             for track_id, forecast in predictor.update(frame, pedestrians, context=context, image=rgb).items():
                 found[(track_id, forecast.rows - 1)] = forecast
-        for (v, track, row), probabilities in expected.items():
-            if v == video_id:
-                assert found[(track, row)].complete
-                worst = max(worst, float(np.abs(found[(track, row)].probabilities - probabilities).max()))
-                compared += 1
+        gap, count = forecast_gap(expected, found, video_id)
+        worst, compared = max(worst, gap), compared + count
     assert compared == len(expected)
     assert worst < 1e-5, worst
 

@@ -20,13 +20,26 @@ def train_run(cache, out, obs_frames=OBS, horizon_frames=HORIZON, **settings):
     return out
 
 
-def eval_probabilities(run_dir, cache_path, split="val"):
-    """(video, track, last observed row) -> the probabilities `eval` scores for that window."""
+def eval_probabilities(run_dir, cache_path, split="val", hidden=False):
+    """(video, track, last observed row) -> the probabilities `eval` scores for that window (`hidden`: with every
+    appearance flag hidden, as `eval --hide-appearance` scores them)."""
     loaded = rundir.load_run(run_dir)
     with open_cache(cache_path) as cache:
         samples = loaded.spec.task.sample_set(cache, split, loaded.train)
-        logits = loaded.predict(samples, loaded.horizon)["future_logits"]
+        logits = loaded.predict(samples.hidden_appearance() if hidden else samples, loaded.horizon)["future_logits"]
     return {(w.video, w.track, w.stop - 1): apply_temperature(row, 1.0) for w, row in zip(samples.windows, logits)}
+
+
+def forecast_gap(expected, found, video_id):
+    """(largest |online - eval| probability, windows compared) over the windows of `video_id` in `expected`
+    (`eval_probabilities`), each of which must have a complete forecast in `found` ((track, row) -> Prediction)."""
+    worst, compared = 0.0, 0
+    for (video, track, row), probabilities in expected.items():
+        if video == video_id:
+            assert found[(track, row)].complete
+            worst = max(worst, float(np.abs(found[(track, row)].probabilities - probabilities).max()))
+            compared += 1
+    return worst, compared
 
 
 def frame_inputs(video, frame):
