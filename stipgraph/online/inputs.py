@@ -13,6 +13,7 @@ import numpy as np
 
 from stipgraph.cache.schema import APPEARANCE_FIELDS, APPEARANCE_GROUPS, ORIENTATION_FIELDS
 from stipgraph.errors import InputError
+from stipgraph.graphmodel.tasks.appearance import appearance_columns
 
 
 @dataclass(frozen=True)
@@ -219,9 +220,8 @@ def appearance_flags(appearance: Mapping[str, int] | None, record: str) -> np.nd
 
 
 def _columns(flags: np.ndarray) -> np.ndarray:
-    """One box's flags (F,) int8, -1 unknown -> its appearance columns (F + 1,) float32, `tasks.appearance`'s
-    layout: the flags with unknown as 0, then known."""
-    return np.append(np.where(flags >= 0, flags, 0), flags.min() >= 0).astype(np.float32)
+    """One box's flags (F,) int8, -1 unknown -> its appearance columns (F + 1,) float32, as a run reads them."""
+    return appearance_columns([flags[None]])[0]
 
 
 _ORIENTATION_COLUMNS = {None: _columns(_UNKNOWN_ORIENTATION), **{word: _columns(row) for word, row in _ORIENTATION_ROWS.items()}}

@@ -91,11 +91,15 @@ def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
             stored = json.loads(record.read_text())
         except (OSError, ValueError) as error:
             raise InputError(f"unreadable cv record ({error}); remove the folder to start over", record) from None
+        compared = identity
         if isinstance(stored, dict) and isinstance(stored.get("train"), dict):  # settings added since count as default
             recorded = stored["train"]
             filled = with_new_defaults(type(cfg.train), recorded)
-            stored = {**stored, "train": {k: v for k, v in filled.items() if k in recorded or k in identity["train"]}}
-        if canonical_json(_without_inert(stored, identity)) == canonical_json(_without_inert(identity, stored)):
+            inert = inert_settings(filled, identity["train"])  # in neither run's way: left out of both sides
+            stored = {**stored, "train": {k: v for k, v in filled.items()
+                                          if (k in recorded or k in identity["train"]) and k not in inert}}
+            compared = {**identity, "train": {k: v for k, v in identity["train"].items() if k not in inert}}
+        if canonical_json(stored) == canonical_json(compared):
             return folder
         if _fold_folders(folder, finished=True):
             raise InputError("holds folds of a cross-validation with other options; rerun with the same ones to "
@@ -105,15 +109,6 @@ def _open_folder(cfg: CVConfig, identity: dict[str, Any]) -> Path:
         (folder / POOLED_FILE).unlink(missing_ok=True)
     write_json_atomic(record, identity)
     return folder
-
-
-def _without_inert(record: Any, other: Any) -> Any:
-    """A cv record less the train settings inert in both it and `other` (`inert_settings`)."""
-    if not (isinstance(record, dict) and isinstance(record.get("train"), dict) and isinstance(other, dict)
-            and isinstance(other.get("train"), dict)):
-        return record
-    inert = inert_settings(record["train"], other["train"])
-    return {**record, "train": {k: v for k, v in record["train"].items() if k not in inert}}
 
 
 def _fold_folders(folder: Path, finished: bool) -> list[Path]:

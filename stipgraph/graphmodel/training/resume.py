@@ -54,9 +54,9 @@ class ResumeState:
         """Refuse a resume whose settings (all but the runtime ones) or cache differ from the interrupted run's
         (a setting `config_class` gained since that run started counts at its default)."""
         stored = with_new_defaults(config_class, self.config["train"])
-        runtime = set(fields_with(TrainConfig, RUNTIME)) | inert_settings(stored, train_dict)
+        ignored = set(fields_with(TrainConfig, RUNTIME)) | inert_settings(stored, train_dict)
         changed = sorted(key for key in set(stored) | set(train_dict)
-                         if key not in runtime and stored.get(key) != train_dict.get(key))
+                         if key not in ignored and stored.get(key) != train_dict.get(key))
         if changed:
             details = ", ".join(f"{key} {stored.get(key)!r} -> {train_dict.get(key)!r}" for key in changed)
             raise InputError(f"cannot resume with other settings ({details}); use the same options or a new --out",
