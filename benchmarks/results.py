@@ -76,6 +76,9 @@ the paper's own network (6 epochs) beside the recipe."""
 TITLES = {"paper_h30": "Paper protocol, observe 30 frames, predict 30", "paper_h60": "observe 30, predict 60",
           "paper_h90": "Paper protocol, observe 30 frames, predict 90", "benchmark_beh": "Benchmark protocol, JAAD_beh",
           "benchmark_all": "Benchmark protocol, JAAD_all"}
+SHORT_TITLES = {"paper_h30": "paper, predict 30", "paper_h90": "paper, predict 90", "benchmark_beh": "JAAD_beh",
+                "benchmark_all": "JAAD_all"}
+"""The protocols' names in the README's orientation table, which is wide enough without the long ones."""
 HEADLINE = {"paper_h30": ("accuracy_mean", "auc", "onset.auc"), "paper_h90": ("accuracy_mean", "auc", "onset.auc"),
             "benchmark_beh": ("accuracy", "auc_benchmark", "f1"),
             "benchmark_all": ("accuracy", "auc_benchmark", "f1")}
@@ -109,9 +112,10 @@ def runs(reduced: bool) -> dict[str, list[str]]:
     """Run name -> `stipgraph cv` options."""
     if reduced:
         small = ["--protocol", "paper", "--obs", "10", "--horizon", "6"]
-        return {"paper_h30_graph": [*small, "--model", "graph", "--epochs", "1", "--set", "hidden_size=16",
-                                    "--set", "ego_motion=true", "--set", "pedestrian_skip=true"],
-                "paper_h30_boosted": [*small, "--model", "boosted"]}
+        graph = [*small, "--model", "graph", "--epochs", "1", "--set", "hidden_size=16", "--set", "ego_motion=true",
+                 "--set", "pedestrian_skip=true"]
+        return {"paper_h30_graph": graph, "paper_h30_boosted": [*small, "--model", "boosted"],
+                "paper_h30_graph_orientation": [*graph, *ORIENTATION]}
     table = {f"{protocol}_{model}": [*args, *_recipe(MODELS[model], protocol)] for protocol, args in PROTOCOLS.items()
              for model in MODELS}
     oriented = {f"{protocol}_{model}_orientation": [*args, *_recipe(MODELS[model], protocol), *ORIENTATION]
@@ -208,7 +212,7 @@ def orientation_table(results: dict[str, dict[str, Any]], pairs: dict[str, dict[
                 gain = difference_cell(pairs.get(f"{protocol}_{model}_orientation"), keys[1])
                 lead = (difference_cell(pairs.get(f"{protocol}_graph_orientation-boosted_switching_orientation"),
                                         keys[1]) if model == "graph" else "")
-                rows.append(f"| {TITLES[protocol]} | {model} + orientation | "
+                rows.append(f"| {SHORT_TITLES[protocol]} | {model} + orientation | "
                             + " | ".join(cell(result, key) for key in keys)
                             + f" | {gain} | {lead} | {hidden_cell(result, keys[0])} |")
         if rows:
@@ -263,14 +267,14 @@ def headline(results: dict[str, dict[str, Any]], pairs: dict[str, dict[str, Any]
 
 
 def paired_table(pairs: dict[str, dict[str, Any]]) -> str:
-    """docs/results.md: graph - model on every headline figure of its protocol, paired."""
-    lines = ["| protocol | graph minus | figure | difference [paired 95%] | ahead |", "|---|---|---|---|---|"]
+    """docs/results.md: first - second on every headline figure of its protocol, paired."""
+    lines = ["| protocol | first | minus | figure | difference [paired 95%] | ahead |", "|---|---|---|---|---|---|"]
     for name, comparison in pairs.items():
         protocol = protocol_of(name)
+        first, second = (comparison[side].removeprefix(protocol + "_") for side in ("first", "second"))
         for key in HEADLINE[protocol]:
-            ahead = compare.ahead(compare.lookup(comparison["difference"], key), "graph",
-                                  comparison["second"].removeprefix(protocol + "_"))
-            lines.append(f"| {TITLES[protocol]} | {name.removeprefix(protocol + '_')} | {NAMES.get(key, key)} | "
+            ahead = compare.ahead(compare.lookup(comparison["difference"], key), first, second)
+            lines.append(f"| {TITLES[protocol]} | {first} | {second} | {NAMES.get(key, key)} | "
                          f"{difference_cell(comparison, key)} | {ahead} |")
     return "\n".join(lines)
 
@@ -312,8 +316,8 @@ def figures(results: dict[str, dict[str, Any]], out: Path, folder: Path) -> list
 
 
 def document(results: dict[str, dict[str, Any]], commands: dict[str, str], written: list[str], seconds: float,
-             reduced: bool, pairs: dict[str, dict[str, Any]]) -> str:
-    """docs/results.md."""
+             reduced: bool, pairs: dict[str, dict[str, Any]], oriented: dict[str, dict[str, Any]] | None = None) -> str:
+    """docs/results.md (`oriented`: the orientation rows' paired differences, `orientation_pairs`)."""
     parts = [
         "# Results on JAAD, geometry mode, by cross-validation",
         "",
@@ -370,6 +374,13 @@ def document(results: dict[str, dict[str, Any]], commands: dict[str, str], writt
                   "videos (`stipgraph compare GRAPH.json MODEL.json`): an interval that excludes zero (bold) "
                   "shows a model ahead; one that holds zero shows neither, however the two rows above differ.",
                   "", paired_table(pairs), ""]
+    if oriented:
+        parts += ["## Paired differences with body orientation", "",
+                  "Each model with annotated body orientation (`--appearance orientation`) minus the same model "
+                  "without it, and the graph model minus boosted_switching, both with it; the rows above named "
+                  "`_orientation` give their figures, the table below (the README's) the figures with orientation "
+                  "hidden at scoring (`--hide-appearance`).", "",
+                  paired_table(oriented), "", orientation_table(results, oriented), ""]
     if written:
         parts += ["## Figures", ""] + [f"![{name}](figures/{name})" for name in written] + [""]
     return "\n".join(parts)
@@ -437,7 +448,8 @@ def main(argv: list[str] | None = None) -> None:
     written = figures(results, args.docs / "figures", args.out)
     pairs = paired_differences(results, args.out, args.bootstrap)
     oriented = orientation_pairs(results, args.out, args.bootstrap)
-    (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced, pairs))
+    (args.docs / "results.md").write_text(document(results, commands, written, total, args.reduced, pairs,
+                                                           oriented))
     table = "\n\n".join(part for part in (headline(results, pairs), orientation_table(results, oriented)) if part)
     if str(args.readme) != "none":
         update_readme(args.readme, table)
@@ -445,7 +457,10 @@ def main(argv: list[str] | None = None) -> None:
                "best": {protocol: best_model(results, protocol, keys[1]) for protocol, keys in HEADLINE.items()},
                "graph_minus": {name: {key: {"value": compare.lookup(pair["value"], key),
                                             **(compare.lookup(pair["difference"], key) or {})}
-                                      for key in HEADLINE[protocol_of(name)]} for name, pair in pairs.items()}}
+                                      for key in HEADLINE[protocol_of(name)]} for name, pair in pairs.items()},
+               "orientation": {name: {key: {"value": compare.lookup(pair["value"], key),
+                                            **(compare.lookup(pair["difference"], key) or {})}
+                                      for key in HEADLINE[protocol_of(name)]} for name, pair in oriented.items()}}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
 
