@@ -85,6 +85,8 @@ HEADLINE = {"paper_h30": ("accuracy_mean", "auc", "onset.auc"), "paper_h90": ("a
 """The figures of each protocol the headline table shows (the ones the project's targets name)."""
 NAMES = {"accuracy_mean": "accuracy (mean over future frames)", "auc": "AUC", "onset.auc": "onset AUC",
          "auc_benchmark": "AUC (benchmark)", "f1": "F1", "accuracy": "accuracy"}
+SHORT_NAMES = {**NAMES, "accuracy_mean": "accuracy_mean"}
+"""The figures' names in the README's orientation table."""
 COLUMNS = ("accuracy_mean", "accuracy_last", "auc", "auc_benchmark", "f1", "precision", "recall", "ece")
 README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
 LONGEST_FIRST = ("benchmark_all_graph", "benchmark_all_graph_orientation", "paper_h30_boosted_switching",
@@ -189,9 +191,9 @@ def orientation_pairs(results: dict[str, dict[str, Any]], folder: Path, draws: i
 
 
 def hidden_cell(result: dict[str, Any], key: str) -> str:
-    """A row's figure with the appearance flags hidden at scoring (`cv --hide-appearance`)."""
-    hidden = result.get("hidden")
-    return "-" if not hidden else cell(hidden, key)
+    """A row's pooled figure with the appearance flags hidden at scoring (`cv --hide-appearance`), no interval."""
+    point = value(result["hidden"], key)[0] if result.get("hidden") else None
+    return "-" if point is None else f"{point:.3f}"
 
 
 def orientation_table(results: dict[str, dict[str, Any]], pairs: dict[str, dict[str, Any]]) -> str:
@@ -212,18 +214,18 @@ def orientation_table(results: dict[str, dict[str, Any]], pairs: dict[str, dict[
                 gain = difference_cell(pairs.get(f"{protocol}_{model}_orientation"), keys[1])
                 lead = (difference_cell(pairs.get(f"{protocol}_graph_orientation-boosted_switching_orientation"),
                                         keys[1]) if model == "graph" else "")
-                rows.append(f"| {SHORT_TITLES[protocol]} | {model} + orientation | "
-                            + " | ".join(cell(result, key) for key in keys)
+                rows.append(f"| {SHORT_TITLES[protocol]} | {model} | " + " | ".join(cell(result, key) for key in keys)
                             + f" | {gain} | {lead} | {hidden_cell(result, keys[0])} |")
         if rows:
-            lines += ["", "| protocol | model | " + " | ".join(NAMES.get(key, key) for key in keys)
-                      + f" | minus the model without, {middle} (paired) | graph - boosted_switching, {middle} "
-                      f"(paired) | {NAMES.get(keys[0], keys[0])}, orientation hidden |",
+            lines += ["", "| protocol | model + orientation | " + " | ".join(SHORT_NAMES.get(key, key) for key in keys)
+                      + f" | with - without, {middle} | graph - boosted_switching, {middle} | "
+                      f"{SHORT_NAMES.get(keys[0], keys[0])}, orientation hidden |",
                       "|---|---|" + "---|" * (len(keys) + 3), *rows]
     if not lines:
         return ""
-    return ("With annotated body orientation (JAAD's per-frame pose flags `--appearance orientation`, standing in "
-            "for a pose estimator on the pedestrian's crop):\n" + "\n".join(lines).strip())
+    return ("With annotated body orientation (`--appearance orientation`, a pose estimator's stand-in); the "
+            "differences paired as above, the last column with orientation hidden at scoring:\n\n"
+            + "\n".join(lines).strip())
 
 
 def difference_cell(comparison: dict[str, Any] | None, key: str) -> str:

@@ -35,7 +35,7 @@ def test_reduced_results_write_the_docs_the_figures_and_the_readme_table(results
     table = readme.read_text()
     assert "\nold\n" not in table and "rest" in table and "accuracy (mean over future frames)" in table and "Best by CV" in table
     assert "graph - model, AUC (paired)" in table and "Paired differences" in text and "| boosted | AUC |" in text
-    rows = [line for line in table.splitlines() if line.startswith("| paper, predict 30 | graph + orientation |")]
+    rows = [line for line in table.splitlines() if line.startswith("| paper, predict 30 | graph |")]
     assert len(rows) == 1  # the orientation table: figures, paired gain, no boosted_switching to lead, hidden
     cells = [part.strip() for part in rows[0].strip("|").split("|")]
     assert len(cells) == 8 and cells[5].startswith(("+", "-", "**")) and cells[6] == "-" and cells[7][0] == "0"
