@@ -394,6 +394,13 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def summarised(pairs: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """summary.json's form of paired comparisons: per pair and headline figure, the pooled difference and its
+    paired bootstrap mean and interval."""
+    return {name: {key: {"value": compare.lookup(pair["value"], key), **(compare.lookup(pair["difference"], key) or {})}
+                   for key in HEADLINE[protocol_of(name)]} for name, pair in pairs.items()}
+
+
 def update_readme(path: Path, table: str) -> None:
     text = path.read_text()
     pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
@@ -457,12 +464,7 @@ def main(argv: list[str] | None = None) -> None:
         update_readme(args.readme, table)
     summary = {"seconds": seconds, "total_seconds": round(total, 1), "figures": written,
                "best": {protocol: best_model(results, protocol, keys[1]) for protocol, keys in HEADLINE.items()},
-               "graph_minus": {name: {key: {"value": compare.lookup(pair["value"], key),
-                                            **(compare.lookup(pair["difference"], key) or {})}
-                                      for key in HEADLINE[protocol_of(name)]} for name, pair in pairs.items()},
-               "orientation": {name: {key: {"value": compare.lookup(pair["value"], key),
-                                            **(compare.lookup(pair["difference"], key) or {})}
-                                      for key in HEADLINE[protocol_of(name)]} for name, pair in oriented.items()}}
+               "graph_minus": summarised(pairs), "orientation": summarised(oriented)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
 
