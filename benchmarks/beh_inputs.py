@@ -1,0 +1,149 @@
+"""Which inputs carry across videos on JAAD_beh? Out-of-fold figures of simple learners, one input group at a time -> JSON.
+
+The windows are the benchmark protocol's (`--subset beh`, 16 observed frames, stride 10), the target each
+window's crossing label, the folds those `stipgraph cv` makes (grouped by video, stratified, the same fold
+seed). Each input group is read as the classical models read it (`models.classical`): the pedestrian's box
+motion over several lags, the pedestrian node's geometry columns at the last observed frame, the scene
+context (last frame and its change), and the annotated body orientation (the four pose flags and their known
+column) of the last observed frame or of five observed frames. Each learner is class-balanced, as the
+crossing loss is, so a window is called crossing where its probability is above 0.5 and the balanced
+accuracy (the benchmark's `auc_benchmark`) reads at that threshold. Every figure has the 95% interval of a
+bootstrap over videos; with `--cv`, a cross-validated model's figures on the same windows are scored beside
+them and each learner's balanced accuracy is paired against the first `--cv` model's. A diagnostic: it shows
+what each input group carries to videos a model has not seen, apart from what a network makes of it.
+
+    .venv/bin/python benchmarks/beh_inputs.py --cache out/results/jaad_geometry.h5 \
+        --cv out/results/cv/benchmark_beh_graph_orientation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sklearn.ensemble import HistGradientBoostingClassifier
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from recogniser import out_of_fold  # noqa: E402
+
+from stipgraph.cache.reader import open_cache  # noqa: E402
+from stipgraph.graphmodel.experiments import compare, cv  # noqa: E402
+from stipgraph.graphmodel.models import classical  # noqa: E402
+from stipgraph.graphmodel.scoring import bootstrap, metrics  # noqa: E402
+from stipgraph.graphmodel.settings import options  # noqa: E402
+from stipgraph.graphmodel.training import train  # noqa: E402
+
+LEARNERS = {
+    "logistic": lambda seed: make_pipeline(StandardScaler(), LogisticRegression(C=0.1, class_weight="balanced",
+                                                                                max_iter=3000)),
+    "boosted": lambda seed: HistGradientBoostingClassifier(max_iter=100, learning_rate=0.05, max_leaf_nodes=15,
+                                                           min_samples_leaf=40, class_weight="balanced",
+                                                           random_state=seed),
+}
+"""Learner name -> an unfitted class-balanced estimator."""
+FIGURES = ("auc_benchmark", "f1", "accuracy", "auc")
+"""The figures reported: balanced accuracy at 0.5, F1, accuracy and the probabilities' AUC."""
+GEOMETRY_COLUMNS = 21
+"""The pedestrian node's geometry columns in a geometry-mode cache (docs/cache.md); the appearance columns follow."""
+
+
+def input_groups(samples) -> dict[str, np.ndarray]:
+    """Each input group and a few unions of them: (W, F) each."""
+    width = samples.appearance_width
+    last_rows = np.stack([samples.track(window).pedestrian[window.stop - 1] for window in samples.windows])
+    groups = {"box motion": classical.motion_features(classical.window_boxes(samples)),
+              "pedestrian node": last_rows[:, :GEOMETRY_COLUMNS],
+              "scene context": classical.context_features(samples),
+              "orientation, last frame": last_rows[:, last_rows.shape[1] - width:],
+              "orientation, 5 frames": classical.appearance_features(samples)}
+    groups["orientation, last frame + scene context"] = np.c_[groups["orientation, last frame"],
+                                                               groups["scene context"]]
+    groups["all of them"] = np.concatenate([groups[name] for name in ("box motion", "pedestrian node",
+                                                                      "scene context", "orientation, 5 frames")], 1)
+    return {name: np.nan_to_num(values.astype(np.float64)) for name, values in groups.items()}
+
+
+def scored(labels: np.ndarray, prob: np.ndarray, videos: np.ndarray, draws: int,
+           reference: list[float | None] | None) -> tuple[dict[str, Any], list[float | None]]:
+    """FIGURES with their video-bootstrap 95% intervals and, given a reference's balanced-accuracy replicates on
+    the same draws, the paired interval of the difference; and this balanced accuracy's replicates."""
+    replicates = bootstrap.metric_replicates(labels, prob, videos, draws=draws, subsets=False)
+    whole = metrics.binary_metrics(labels, prob)
+    result: dict[str, Any] = {}
+    for name in FIGURES:
+        ci = bootstrap.interval(replicates[name])
+        result[name] = {"value": round(float(whole[name]), 4), "ci95": [round(v, 4) for v in ci["ci95"]]}
+    if reference is not None:
+        difference = bootstrap.interval(bootstrap.differences({"auc_benchmark": replicates["auc_benchmark"]},
+                                                              {"auc_benchmark": reference})["auc_benchmark"])
+        result["auc_benchmark_minus_first_cv"] = {"mean": round(difference["mean"], 4),
+                                                  "ci95": [round(v, 4) for v in difference["ci95"]]}
+    return result, replicates["auc_benchmark"]
+
+
+def cv_probabilities(path: Path, keys: list[tuple[str, str, int]]) -> np.ndarray:
+    """A cross-validation's out-of-fold crossing probability (W,), in the order of `keys`."""
+    pooled = compare.load_pooled(path)
+    row = {key: index for index, key in enumerate(pooled.keys)}
+    if any(key not in row for key in keys):
+        raise SystemExit(f"{path}: its windows are not this cache's JAAD_beh windows")
+    return pooled.prob[0][[row[key] for key in keys]].reshape(len(keys), -1)[:, -1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", type=Path, required=True,
+                        help="a geometry-mode feature cache with the orientation group (stipgraph features)")
+    parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--fold-seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
+    parser.add_argument("--cv", type=Path, action="append", default=[],
+                        help="a cv JSON of the same windows (repeatable; every balanced accuracy is also paired "
+                             "against the first)")
+    parser.add_argument("--bootstrap", type=int, default=1000, help="draws of the video bootstrap")
+    args = parser.parse_args()
+    started = time.perf_counter()
+    config = options.train_config(model="boosted", protocol="benchmark", subset="beh", appearance="orientation",
+                                  cache=args.cache, out=Path("unused"))
+    spec, config = train.resolve(dataclasses.replace(config, train_splits=cv.LABELLED_SPLITS, videos=None))
+    with open_cache(config.cache) as cache:
+        samples = spec.task.sample_set(cache, cv.LABELLED_SPLITS, config)
+        videos = np.array([window.video for window in samples.windows])
+        labels = np.array([int(window.label) for window in samples.windows])
+        folds = cv.assign_folds(videos, labels, args.folds, args.fold_seed)
+        groups = input_groups(samples)
+        keys = [window.key for window in samples.windows]
+    models, reference = {}, None
+    for path in args.cv:
+        models[str(path)], replicates = scored(labels, cv_probabilities(path, keys), videos, args.bootstrap,
+                                               reference)
+        reference = replicates if reference is None else reference
+    figures: dict[str, dict[str, Any]] = {}
+    with threadpool_limits(1):
+        for group, features in groups.items():
+            figures[group] = {}
+            for name in args.learners:
+                predicted = out_of_fold(LEARNERS[name], features, labels, np.ones(len(labels), bool), videos,
+                                        folds, args.seed)
+                figures[group][name], _ = scored(labels, predicted, videos, args.bootstrap, reference)
+                print(f"{group} {name}: {figures[group][name]}", file=sys.stderr, flush=True)
+    print(json.dumps({
+        "windows": len(labels), "crossing": int(labels.sum()), "videos": int(np.unique(videos).size),
+        "folds": args.folds, "bootstrap": args.bootstrap, "inputs": figures, "cv": models,
+        "seconds": round(time.perf_counter() - started, 1)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
