@@ -5,7 +5,9 @@ window's crossing label, the folds those `stipgraph cv` makes (grouped by video,
 seed). Each input group is read as the classical models read it (`models.classical`): the pedestrian's box
 motion over several lags, the pedestrian node's geometry columns at the last observed frame, the scene
 context (last frame and its change), and the annotated body orientation (the four pose flags and their known
-column) of the last observed frame or of five observed frames. Each learner is class-balanced, as the
+column) of the last observed frame or of five observed frames. As a control, `--control-draws` random codes
+per track (noise that tells tracks apart, as a track's boxes do, and says nothing of crossing) are scored the
+same way: the range of their figures is what memorising tracks alone scores out of fold. Each learner is class-balanced, as the
 crossing loss is, so a window is called crossing where its probability is above 0.5 and the balanced
 accuracy (the benchmark's `auc_benchmark`) reads at that threshold. Every figure has the 95% interval of a
 bootstrap over videos; with `--cv`, a cross-validated model's figures on the same windows are scored beside
@@ -56,6 +58,18 @@ FIGURES = ("auc_benchmark", "f1", "accuracy", "auc")
 """The figures reported: balanced accuracy at 0.5, F1, accuracy and the probabilities' AUC."""
 GEOMETRY_COLUMNS = 21
 """The pedestrian node's geometry columns in a geometry-mode cache (docs/cache.md); the appearance columns follow."""
+CODE_WIDTH = 40
+"""Columns of the control's random code per track (as many as the box-motion group has)."""
+
+
+def track_code(samples, seed: int) -> np.ndarray:
+    """A control group (W, CODE_WIDTH): seeded Gaussian noise, one draw per track, the same in all its windows.
+    It says nothing about crossing but tells one track from another, as a track's boxes do, so its figures are
+    what memorising tracks alone scores out of fold."""
+    tracks = [f"{window.video}/{window.track}" for window in samples.windows]
+    index = {name: row for row, name in enumerate(sorted(set(tracks)))}
+    codes = np.random.default_rng(seed).normal(size=(len(index), CODE_WIDTH))
+    return codes[[index[name] for name in tracks]]
 
 
 def input_groups(samples) -> dict[str, np.ndarray]:
@@ -92,6 +106,19 @@ def scored(labels: np.ndarray, prob: np.ndarray, videos: np.ndarray, draws: int,
     return result, replicates["auc_benchmark"]
 
 
+def control_range(make, codes: list[np.ndarray], labels: np.ndarray, videos: np.ndarray, folds: list[list[str]],
+                  seed: int) -> dict[str, Any]:
+    """Each FIGURES figure of the learner on each random code, out of fold, and their smallest and largest."""
+    values: dict[str, list[float]] = {name: [] for name in FIGURES}
+    for code in codes:
+        predicted = out_of_fold(make, code, labels, np.ones(len(labels), bool), videos, folds, seed)
+        scores = metrics.binary_metrics(labels, predicted)
+        for name in FIGURES:
+            values[name].append(round(float(scores[name]), 4))
+    return {name: {"draws": found, "range": [min(found), max(found)] if found else None}
+            for name, found in values.items()}
+
+
 def cv_probabilities(path: Path, keys: list[tuple[str, str, int]]) -> np.ndarray:
     """A cross-validation's out-of-fold crossing probability (W,), in the order of `keys`."""
     pooled = compare.load_pooled(path)
@@ -113,6 +140,8 @@ def main() -> None:
                         help="a cv JSON of the same windows (repeatable; every balanced accuracy is also paired "
                              "against the first)")
     parser.add_argument("--bootstrap", type=int, default=1000, help="draws of the video bootstrap")
+    parser.add_argument("--control-draws", type=int, default=10,
+                        help="random codes per track scored as the control (their range is reported)")
     args = parser.parse_args()
     started = time.perf_counter()
     config = options.train_config(model="boosted", protocol="benchmark", subset="beh", appearance="orientation",
@@ -124,6 +153,7 @@ def main() -> None:
         labels = np.array([int(window.label) for window in samples.windows])
         folds = cv.assign_folds(videos, labels, args.folds, args.fold_seed)
         groups = input_groups(samples)
+        codes = [track_code(samples, args.seed + draw) for draw in range(args.control_draws)]
         keys = [window.key for window in samples.windows]
     models, reference = {}, None
     for path in args.cv:
@@ -139,9 +169,11 @@ def main() -> None:
                                         folds, args.seed)
                 figures[group][name], _ = scored(labels, predicted, videos, args.bootstrap, reference)
                 print(f"{group} {name}: {figures[group][name]}", file=sys.stderr, flush=True)
+        control = {name: control_range(LEARNERS[name], codes, labels, videos, folds, args.seed)
+                   for name in args.learners}
     print(json.dumps({
         "windows": len(labels), "crossing": int(labels.sum()), "videos": int(np.unique(videos).size),
-        "folds": args.folds, "bootstrap": args.bootstrap, "inputs": figures, "cv": models,
+        "folds": args.folds, "bootstrap": args.bootstrap, "inputs": figures, "control": control, "cv": models,
         "seconds": round(time.perf_counter() - started, 1)}, indent=1))
 
 

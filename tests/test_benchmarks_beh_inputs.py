@@ -23,7 +23,7 @@ def test_beh_inputs_scores_every_group_and_pairs_against_the_cv_model(tiny_cache
                    capture_output=True, text=True, timeout=300, check=True, env=env)
     (tmp_path / "again.json").write_text((tmp_path / "boosted.json").read_text())  # the same predictions twice
     args = [sys.executable, str(SCRIPT), "--cache", str(tiny_cache), "--folds", "2", "--bootstrap", "200",
-            "--cv", str(tmp_path / "boosted.json"), "--cv", str(tmp_path / "again.json")]
+            "--control-draws", "3", "--cv", str(tmp_path / "boosted.json"), "--cv", str(tmp_path / "again.json")]
     done = subprocess.run(args, capture_output=True, text=True, timeout=300, check=False, env=env)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
@@ -39,4 +39,8 @@ def test_beh_inputs_scores_every_group_and_pairs_against_the_cv_model(tiny_cache
                 low, high = score[name]["ci95"]
                 assert 0.0 <= low <= score[name]["value"] <= high <= 1.0, (name, score)
             assert set(score["auc_benchmark_minus_first_cv"]) == {"mean", "ci95"}
+    for scores in result["control"].values():  # three random codes per track, each scored like a group
+        low, high = scores["auc_benchmark"]["range"]
+        assert len(scores["auc_benchmark"]["draws"]) == 3 and low == min(scores["auc_benchmark"]["draws"]) <= high
+    assert set(result["control"]) == {"logistic", "boosted"}
     assert 0 < result["crossing"] < result["windows"]
