@@ -316,3 +316,29 @@ def test_the_dropout_of_runs_that_read_no_appearance_is_no_change(tiny_cache, tm
                                                                                       appearance="orientation"))))
     with pytest.raises(InputError, match="other options"):
         cross_validation._open_folder(config, oriented)
+
+
+def test_a_node_of_appearance_alone_reads_the_flags_and_no_box_column():
+    """`pedestrian_inputs appearance`: the pedestrian node reads the last `appearance_width` columns alone, so a
+    change of any other pedestrian column moves no logit, and a change of a flag does."""
+    from support.model_inputs import build_model, random_model_inputs, small_model_config
+
+    torch.manual_seed(0)
+    model = build_model(small_model_config(appearance_width=2, pedestrian_inputs="appearance")).eval()
+    inputs = random_model_inputs(batch=2, frames=6, seed=1, present_objects=1)
+    with torch.no_grad():
+        base = model(**inputs)["future_logits"]
+        boxes = {**inputs, "pedestrian": inputs["pedestrian"].clone()}
+        boxes["pedestrian"][..., :-2] += 3.0
+        flags = {**inputs, "pedestrian": inputs["pedestrian"].clone()}
+        flags["pedestrian"][..., -1] += 3.0
+        assert torch.equal(model(**boxes)["future_logits"], base)
+        assert not torch.allclose(model(**flags)["future_logits"], base)
+    assert model.embed_pedestrian[0].in_features == 2
+
+
+def test_a_node_of_appearance_alone_needs_the_group(tiny_cache, tmp_path):
+    result = invoke("train", "--cache", tiny_cache, "--out", tmp_path / "run", "--set", "pedestrian_inputs=appearance",
+                    "--epochs", "1")
+    assert result.exit_code == 2 and "needs --appearance" in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1

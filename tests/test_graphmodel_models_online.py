@@ -72,6 +72,9 @@ VARIANTS = [
     {"ego_motion": True, "box_motion": True, "pedestrian_skip": True, "future_head": "switching", "wide": True},
     {"ego_motion": True, "box_motion": True, "future_head": "switching", "wide": True, "wide_start": True},
     {"features": "pedestrian_only", "future_head": "switching", "wide": True, "wide_start": True},
+    {"appearance_width": 3, "pedestrian_inputs": "appearance"},
+    {"appearance_width": 2, "pedestrian_inputs": "appearance", "box_motion": True, "ego_motion": True,
+     "future_head": "switching", "wide": True},
 ]
 
 

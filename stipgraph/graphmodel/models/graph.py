@@ -78,7 +78,8 @@ class GraphIntentModel(StandardisedModel):
         self.has_edges = self.has_graph and self.uses_context and config.graph_layers > 0
         self.uses_objects = self.uses_context and (self.has_edges or config.model == "concat" or config.context_gru)
         motion = (BOX_MOTION_DIM if config.box_motion else 0) + (EGO_MOTION_DIM if config.ego_motion else 0)
-        self.embed_pedestrian = nn.Sequential(nn.Linear(config.pedestrian_dim + motion, hidden), nn.ReLU())
+        own = config.appearance_width if config.pedestrian_inputs == "appearance" else config.pedestrian_dim
+        self.embed_pedestrian = nn.Sequential(nn.Linear(own + motion, hidden), nn.ReLU())
         if self.uses_context:
             self.embed_context = nn.Sequential(nn.Linear(config.context_dim, hidden), nn.ReLU())
         if self.uses_objects:
@@ -232,12 +233,18 @@ class GraphIntentModel(StandardisedModel):
     def _pedestrian_state(self, pedestrian: torch.Tensor, context_spatial: torch.Tensor) -> torch.Tensor:
         """The pedestrian node's state (B, T, H): standardised features (noisy while training), box and ego
         motion beside them where switched on, embedded, through the pedestrian GRU."""
-        pedestrian = self._noisy(self._standardise("pedestrian", pedestrian))  # (B, T, Dp)
+        pedestrian = self._noisy(self.pedestrian_columns(self._standardise("pedestrian", pedestrian)))  # (B, T, Dp)
         if self.config.box_motion:
             pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
         if self.config.ego_motion:
             pedestrian = torch.cat([pedestrian, ego_motion(context_spatial)], dim=-1)
         return self._temporal("pedestrian_gru", self.embed_pedestrian(pedestrian))
+
+    def pedestrian_columns(self, standardised: torch.Tensor) -> torch.Tensor:
+        """The standardised pedestrian columns (..., Dp) the node reads: all, or the appearance columns alone."""
+        if self.config.pedestrian_inputs == "appearance":
+            return standardised[..., standardised.shape[-1] - self.config.appearance_width:]
+        return standardised
 
     def _alone(self, batch: int, device: torch.device) -> torch.Tensor | None:
         """Training only: the windows (B,) whose whole neighbourhood, context node and objects, is dropped."""

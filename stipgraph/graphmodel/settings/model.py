@@ -25,6 +25,7 @@ FEATURE_SETS = ("pedestrian_only", "with_context", "with_object_class")
 TEMPORAL_POOLS = ("mean", "last")
 FUTURE_HEADS = ("gru", "switching")
 ADJACENCY_NORMS = ("none", "row")
+PEDESTRIAN_INPUTS = ("all", "appearance")
 
 
 def settable_fields(config_class: type) -> tuple[str, ...]:
@@ -76,6 +77,10 @@ class ModelConfig:
     boosted_switching's start expert. `wide_observed` (with `wide` and the switching head) adds the
     first MLP's now shift to every observed frame's crossing logit too, read from the window up to that
     frame, so the MLP learns to recognise crossing from every observed frame, as the observed head does.
+    `pedestrian_inputs` "appearance" (with `--appearance`) has the pedestrian node read the appearance
+    columns alone (the flags and known columns ending the pedestrian input, `appearance_width` of them), as
+    the paper's node reads the crop alone: the box then enters through the motion inputs (if on), the
+    spatial vectors and the edges.
     """
 
     pedestrian_dim: int = setting(roles=(DERIVED,))
@@ -114,6 +119,8 @@ class ModelConfig:
     wide_lr_scale: float = 10.0  # wide: its learning rate, a multiple of the rest's
     wide_start: bool = False  # wide: a second MLP, of the summary and the last frame's scene context, shifts the start logit
     wide_observed: bool = False  # wide: its now shift also on every observed frame's logit (that frame's window)
+    pedestrian_inputs: str = setting("all", choices=PEDESTRIAN_INPUTS)  # appearance: the node reads the flags alone
+    appearance_width: int = setting(0, roles=(DERIVED,))  # appearance columns ending the pedestrian input (--appearance)
 
     def __post_init__(self) -> None:
         for name in fields_with(type(self), SIZE):
@@ -142,6 +149,10 @@ class ModelConfig:
                            ("wide_observed", "adds the wide path's now shift to the observed frames' logits")):
             if getattr(self, part) and not (self.wide and self.future_head == "switching"):
                 raise ValueError(f"{part} {what}: it needs wide and future_head switching")
+        if self.pedestrian_inputs == "appearance" and (self.appearance_width < 1
+                                                        or self.model not in ("graph", "concat")):
+            raise ValueError("pedestrian_inputs appearance has the pedestrian node read the appearance flags alone: "
+                             "it needs --appearance orientation or all, and model graph or concat")
 
     @classmethod
     def for_run(cls, name: str, architecture: dict[str, Any], facts: dict[str, Any], horizon_frames: int) -> ModelConfig:
@@ -155,6 +166,7 @@ class ModelConfig:
             model=name,
             horizon_frames=int(horizon_frames),
             n_object_classes=int(facts.get("n_object_classes", 0)) if features == "with_object_class" else 0,
+            appearance_width=int(facts.get("appearance_width", 0)),
             **architecture,
         )
 

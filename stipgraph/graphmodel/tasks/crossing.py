@@ -168,6 +168,7 @@ class CrossingTask:
         identity = cache.identity()
         return {**identity, "n_object_classes": int(train_set.n_object_classes),
                 "pedestrian_dim": int(identity["pedestrian_dim"]) + appearance_width(cfg.appearance_groups),
+                "appearance_width": appearance_width(cfg.appearance_groups),
                 "protocol": cfg.protocol, "obs_frames": int(cfg.obs_frames), "appearance": cfg.appearance,
                 "appearance_dropout": float(cfg.appearance_dropout) if cfg.appearance_groups else 0.0}
 
