@@ -233,7 +233,7 @@ class GraphIntentModel(StandardisedModel):
     def _pedestrian_state(self, pedestrian: torch.Tensor, context_spatial: torch.Tensor) -> torch.Tensor:
         """The pedestrian node's state (B, T, H): standardised features (noisy while training), box and ego
         motion beside them where switched on, embedded, through the pedestrian GRU."""
-        pedestrian = self._noisy(self.pedestrian_columns(self._standardise("pedestrian", pedestrian)))  # (B, T, Dp)
+        pedestrian = self._noisy(self.pedestrian_columns(self._standardise("pedestrian", pedestrian)))  # (B, T, D)
         if self.config.box_motion:
             pedestrian = torch.cat([pedestrian, box_motion(context_spatial)], dim=-1)
         if self.config.ego_motion:

@@ -291,7 +291,7 @@ class OnlineGraphStep(nn.Module):
         own window start decides which of the context_spatial `rows` (P, L + 1, 8), this one last, its motion
         reads)."""
         model = self.model
-        standard = model.pedestrian_columns(model._standardise("pedestrian", pedestrian))  # (P, Dp)
+        standard = model.pedestrian_columns(model._standardise("pedestrian", pedestrian))  # (P, D)
         if not (self.config.box_motion or self.config.ego_motion):
             return model.embed_pedestrian(standard).unsqueeze(1)
         first = (rows.shape[1] - 1 - age.clamp(max=rows.shape[1] - 1)).long()  # (P, C): each chain's first row
