@@ -21,7 +21,6 @@ what each input group carries to videos a model has not seen, apart from what a 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -37,14 +36,12 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recogniser import out_of_fold  # noqa: E402
+from recogniser import cv_windows, out_of_fold  # noqa: E402
 
-from stipgraph.cache.reader import open_cache  # noqa: E402
-from stipgraph.graphmodel.experiments import compare, cv  # noqa: E402
+from stipgraph.graphmodel.experiments import compare  # noqa: E402
 from stipgraph.graphmodel.models import classical  # noqa: E402
 from stipgraph.graphmodel.scoring import bootstrap, metrics  # noqa: E402
 from stipgraph.graphmodel.settings import options  # noqa: E402
-from stipgraph.graphmodel.training import train  # noqa: E402
 
 LEARNERS = {
     "logistic": lambda seed: make_pipeline(StandardScaler(), LogisticRegression(C=0.1, class_weight="balanced",
@@ -146,12 +143,7 @@ def main() -> None:
     started = time.perf_counter()
     config = options.train_config(model="boosted", protocol="benchmark", subset="beh", appearance="orientation",
                                   cache=args.cache, out=Path("unused"))
-    spec, config = train.resolve(dataclasses.replace(config, train_splits=cv.LABELLED_SPLITS, videos=None))
-    with open_cache(config.cache) as cache:
-        samples = spec.task.sample_set(cache, cv.LABELLED_SPLITS, config)
-        videos = np.array([window.video for window in samples.windows])
-        labels = np.array([int(window.label) for window in samples.windows])
-        folds = cv.assign_folds(videos, labels, args.folds, args.fold_seed)
+    with cv_windows(config, args.folds, args.fold_seed) as (samples, videos, labels, folds):
         groups = input_groups(samples)
         codes = [track_code(samples, args.seed + draw) for draw in range(args.control_draws)]
         keys = [window.key for window in samples.windows]

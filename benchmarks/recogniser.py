@@ -21,6 +21,8 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +66,18 @@ def feature_sets(samples) -> dict[str, np.ndarray]:
     context = classical.context_features(samples)
     sets = {"motion": motion, "motion+ego": np.c_[motion, ego], "motion+ego+context": np.c_[motion, ego, context]}
     return {name: np.nan_to_num(values) for name, values in sets.items()}
+
+
+@contextmanager
+def cv_windows(config, folds: int, fold_seed: int) -> Iterator[tuple[Any, np.ndarray, np.ndarray, list[list[str]]]]:
+    """The labelled windows of a training config as `stipgraph cv` sees them, the cache open meanwhile: the sample
+    set, each window's video and label, and the held-out videos of each of cv's `folds` folds."""
+    spec, config = train.resolve(dataclasses.replace(config, train_splits=cv.LABELLED_SPLITS, videos=None))
+    with open_cache(config.cache) as cache:
+        samples = spec.task.sample_set(cache, cv.LABELLED_SPLITS, config)
+        videos = np.array([window.video for window in samples.windows])
+        labels = np.array([int(window.label) for window in samples.windows])
+        yield samples, videos, labels, cv.assign_folds(videos, labels, folds, fold_seed)
 
 
 def out_of_fold(make, features: np.ndarray, target: np.ndarray, known: np.ndarray, videos: np.ndarray,
@@ -116,12 +130,7 @@ def main() -> None:
     started = time.perf_counter()
     config = options.train_config(model="boosted_switching", protocol="paper", obs_frames=args.obs,
                                   horizon_frames=args.horizon, cache=args.cache, out=Path("unused"))
-    spec, config = train.resolve(dataclasses.replace(config, train_splits=cv.LABELLED_SPLITS, videos=None))
-    with open_cache(config.cache) as cache:
-        samples = spec.task.sample_set(cache, cv.LABELLED_SPLITS, config)
-        videos = np.array([window.video for window in samples.windows])
-        labels = np.array([int(window.label) for window in samples.windows])
-        folds = cv.assign_folds(videos, labels, args.folds, args.fold_seed)
+    with cv_windows(config, args.folds, args.fold_seed) as (samples, videos, _, folds):
         target, known = classical.crossing_now(samples)
         sets = feature_sets(samples)
         keys = [window.key for window in samples.windows]
