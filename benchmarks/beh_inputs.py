@@ -36,9 +36,8 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recogniser import cv_windows, out_of_fold  # noqa: E402
+from recogniser import cv_probabilities, cv_windows, out_of_fold  # noqa: E402
 
-from stipgraph.graphmodel.experiments import compare  # noqa: E402
 from stipgraph.graphmodel.models import classical  # noqa: E402
 from stipgraph.graphmodel.scoring import bootstrap, metrics  # noqa: E402
 from stipgraph.graphmodel.settings import options  # noqa: E402
@@ -71,13 +70,13 @@ def track_code(samples, seed: int) -> np.ndarray:
 
 def input_groups(samples) -> dict[str, np.ndarray]:
     """Each input group and a few unions of them: (W, F) each."""
-    width = samples.appearance_width
     last_rows = np.stack([samples.track(window).pedestrian[window.stop - 1] for window in samples.windows])
+    lagged = classical.appearance_features(samples)  # the flags at APPEARANCE_LAGS, the last frame's first
     groups = {"box motion": classical.motion_features(classical.window_boxes(samples)),
               "pedestrian node": last_rows[:, :GEOMETRY_COLUMNS],
               "scene context": classical.context_features(samples),
-              "orientation, last frame": last_rows[:, last_rows.shape[1] - width:],
-              "orientation, 5 frames": classical.appearance_features(samples)}
+              "orientation, last frame": lagged[:, :samples.appearance_width],
+              "orientation, 5 frames": lagged}
     groups["orientation, last frame + scene context"] = np.c_[groups["orientation, last frame"],
                                                                groups["scene context"]]
     groups["all of them"] = np.concatenate([groups[name] for name in ("box motion", "pedestrian node",
@@ -116,15 +115,6 @@ def control_range(make, codes: list[np.ndarray], labels: np.ndarray, videos: np.
             for name, found in values.items()}
 
 
-def cv_probabilities(path: Path, keys: list[tuple[str, str, int]]) -> np.ndarray:
-    """A cross-validation's out-of-fold crossing probability (W,), in the order of `keys`."""
-    pooled = compare.load_pooled(path)
-    row = {key: index for index, key in enumerate(pooled.keys)}
-    if any(key not in row for key in keys):
-        raise SystemExit(f"{path}: its windows are not this cache's JAAD_beh windows")
-    return pooled.prob[0][[row[key] for key in keys]].reshape(len(keys), -1)[:, -1]
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, required=True,
@@ -149,8 +139,8 @@ def main() -> None:
         keys = [window.key for window in samples.windows]
     models, reference = {}, None
     for path in args.cv:
-        models[str(path)], replicates = scored(labels, cv_probabilities(path, keys), videos, args.bootstrap,
-                                               reference)
+        models[str(path)], replicates = scored(labels, cv_probabilities(path, keys, "JAAD_beh windows")[:, -1], videos,
+                                               args.bootstrap, reference)
         reference = replicates if reference is None else reference
     figures: dict[str, dict[str, Any]] = {}
     with threadpool_limits(1):

@@ -91,13 +91,14 @@ def out_of_fold(make, features: np.ndarray, target: np.ndarray, known: np.ndarra
     return predicted
 
 
-def cv_first_frame(path: Path, keys: list[tuple[str, str, int]]) -> np.ndarray:
-    """A cross-validation's out-of-fold probability (W,) at the first future frame, in the order of `keys`."""
+def cv_probabilities(path: Path, keys: list[tuple[str, str, int]], windows: str) -> np.ndarray:
+    """A cross-validation's out-of-fold probabilities (W, K), in the order of `keys` (K = 1 under the benchmark
+    protocol); its windows not all of them exits naming `windows`, what they should be."""
     pooled = compare.load_pooled(path)
     row = {key: index for index, key in enumerate(pooled.keys)}
     if any(key not in row for key in keys):
-        raise SystemExit(f"{path}: its windows are not this cache's paper-protocol windows")
-    return pooled.prob[0][[row[key] for key in keys], 0]
+        raise SystemExit(f"{path}: its windows are not this cache's {windows}")
+    return pooled.prob[0][[row[key] for key in keys]].reshape(len(keys), -1)
 
 
 def scored(target: np.ndarray, predicted: np.ndarray, videos: np.ndarray, draws: int,
@@ -136,7 +137,7 @@ def main() -> None:
         keys = [window.key for window in samples.windows]
     proxies, reference = {}, None
     for path in args.cv:
-        proxies[str(path)], replicates = scored(target[known], cv_first_frame(path, keys)[known], videos[known],
+        proxies[str(path)], replicates = scored(target[known], cv_probabilities(path, keys, "paper-protocol windows")[known, 0], videos[known],
                                                 args.bootstrap, reference)
         reference = replicates if reference is None else reference
     auc: dict[str, dict[str, Any]] = {}
